@@ -1,0 +1,214 @@
+"""Planning and policy evaluation in the HLM (Sections 4.2 and 5.3).
+
+Every HLM action c either moves to the single successor succ(c) with
+probability p_c or fails, so the maximal probability of reaching the goal
+satisfies V(s) = max_c p_c V(succ(c)), V(goal) = 1, V(fail) = 0.  With weights
+-log p_c >= 0 this is a shortest-path problem: Dijkstra gives the optimal
+values and a deterministic memoryless meta-policy whose decisions form a tree
+towards the goal, so it follows one simple path from every state.  Values are
+recomputed as exact products along that tree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.linalg import spsolve
+
+from vcrl.hlm.model import HLM
+
+
+@dataclass(frozen=True)
+class MetaPolicy:
+    """A stationary HLM policy: probs[s, k] is the probability of running subsystem k in state s."""
+
+    probs: np.ndarray
+
+    @classmethod
+    def deterministic(cls, hlm: HLM, choice: dict[int, str | int]) -> MetaPolicy:
+        """From a map HLM state -> subsystem (name or index); states left out choose nothing."""
+        probs = np.zeros((hlm.n_states, hlm.n_subsystems))
+        for s, c in choice.items():
+            k = hlm.index[c] if isinstance(c, str) else int(c)
+            if k not in hlm.actions[s]:
+                raise ValueError(f"subsystem '{hlm.names[k]}' is not available in HLM state {hlm.states[s].label}")
+            probs[s, k] = 1.0
+        return cls(probs)
+
+    def choice(self, s: int) -> int | None:
+        """The subsystem index chosen deterministically in state s, or None."""
+        row = self.probs[s]
+        k = int(np.argmax(row))
+        return k if row[k] == 1.0 else None
+
+    def path(self, hlm: HLM, start: int | None = None) -> tuple[str, ...]:
+        """Subsystems run from `start` (default: the initial class) under this deterministic policy.
+
+        Stops at the goal or the failure class, at a state with no deterministic
+        choice, or before repeating a state (a cycle).
+        """
+        s = hlm.initial if start is None else start
+        seen, out = set(), []
+        while s not in (hlm.goal, hlm.fail) and s not in seen:
+            seen.add(s)
+            k = self.choice(s)
+            if k is None:
+                break
+            out.append(hlm.names[k])
+            s = int(hlm.succ[k])
+        return tuple(out)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """An optimal meta-policy for fixed parameters p, with its exact values."""
+
+    value: float  # max P(reach goal) from the initial class
+    values: np.ndarray  # per HLM state
+    policy: MetaPolicy
+    path: tuple[str, ...]
+
+
+def _edge_arrays(hlm: HLM) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(state, subsystem, successor) columns of the HLM's edges."""
+    arr = np.array(hlm.edges(), dtype=np.int64).reshape(-1, 3)
+    return arr[:, 0], arr[:, 1], arr[:, 2]
+
+
+class ShortestPathGraph:
+    """The HLM action graph prepared for repeated shortest-path queries with per-subsystem weights.
+
+    Parallel subsystems between the same pair of classes are reduced to the
+    lightest one before each query, so csgraph sees a simple graph.
+    """
+
+    def __init__(self, hlm: HLM):
+        self.hlm = hlm
+        src, ks, dst = _edge_arrays(hlm)
+        order = np.lexsort((ks, dst, src))
+        self.src, self.ks, self.dst = src[order], ks[order], dst[order]
+        n = hlm.n_states
+        pair = self.src * n + self.dst
+        self.starts = np.flatnonzero(np.r_[True, pair[1:] != pair[:-1]]) if len(pair) else np.zeros(0, np.int64)
+
+    def query(self, weights: np.ndarray, reverse: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
+        """Distances to the goal (reverse=True) or from the initial class, predecessors and best subsystem per pair.
+
+        `weights[k]` >= 0 is the length of subsystem k; np.inf removes it.
+        """
+        n = self.hlm.n_states
+        w = weights[self.ks]
+        if len(w) == 0:
+            dist = np.full(n, np.inf)
+            dist[self.hlm.goal if reverse else self.hlm.initial] = 0.0
+            return dist, np.full(n, -9999), {}
+        mins = np.minimum.reduceat(w, self.starts)
+        # index of the lightest (first, by subsystem order) edge of each parallel group
+        group = np.repeat(np.arange(len(self.starts)), np.diff(np.r_[self.starts, len(w)]))
+        is_min = np.flatnonzero(w == mins[group])
+        first = np.full(len(self.starts), len(w))
+        np.minimum.at(first, group[is_min], is_min)
+        keep = np.isfinite(mins)
+        s, t = self.src[self.starts][keep], self.dst[self.starts][keep]
+        best = {(int(a), int(b)): int(self.ks[e]) for a, b, e in zip(s, t, first[keep], strict=True)}
+        rows, cols = (t, s) if reverse else (s, t)
+        g = sp.csr_matrix((mins[keep], (rows, cols)), shape=(n, n))
+        origin = self.hlm.goal if reverse else self.hlm.initial
+        dist, pred = dijkstra(g, directed=True, indices=origin, return_predecessors=True)
+        return dist, pred, best
+
+    def path_from_initial(self, weights: np.ndarray) -> tuple[float, list[int]] | None:
+        """Lightest path initial -> goal: its length and subsystem indices, or None if unreachable."""
+        hlm = self.hlm
+        dist, pred, best = self.query(weights, reverse=False)
+        if not np.isfinite(dist[hlm.goal]):
+            return None
+        out, t = [], hlm.goal
+        while t != hlm.initial:
+            s = int(pred[t])
+            out.append(best[(s, t)])
+            t = s
+        return float(dist[hlm.goal]), out[::-1]
+
+
+def _neglog(p: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore"):
+        return np.where(p > 0, -np.log(np.clip(p, 1e-300, 1.0)), np.inf)
+
+
+def max_reach(hlm: HLM, p, graph: ShortestPathGraph | None = None) -> Plan:
+    """The meta-policy maximising P(reach goal) for parameters p, with its exact values."""
+    p = hlm.params(p)
+    if np.any((p < 0) | (p > 1)):
+        raise ValueError("parameters must lie in [0, 1]")
+    graph = graph or ShortestPathGraph(hlm)
+    dist, pred, best = graph.query(_neglog(p), reverse=True)
+    # pred[s] is the next class on the shortest path from s to the goal.
+    values = np.zeros(hlm.n_states)
+    values[hlm.goal] = 1.0
+    choice: dict[int, int] = {}
+    for s in np.argsort(dist, kind="stable"):
+        s = int(s)
+        if s == hlm.goal or not np.isfinite(dist[s]):
+            continue
+        t = int(pred[s])
+        k = best[(s, t)]
+        choice[s] = k
+        values[s] = p[k] * values[t]
+    policy = MetaPolicy.deterministic(hlm, choice)
+    # Classes that cannot reach the goal still get a (useless) deterministic choice.
+    for s, acts in enumerate(hlm.actions):
+        if acts and s not in choice:
+            policy.probs[s, acts[0]] = 1.0
+    return Plan(float(values[hlm.initial]), values, policy, policy.path(hlm))
+
+
+def evaluate(hlm: HLM, p, policy: MetaPolicy) -> np.ndarray:
+    """P(reach goal) from every HLM state under a (possibly stochastic) meta-policy.
+
+    The reach probabilities solve x = P_pi x + b on the states that reach the
+    goal with positive probability (found by graph search); every other state
+    has value 0, which makes the remaining linear system non-singular.
+    """
+    p = hlm.params(p)
+    n = hlm.n_states
+    probs = np.asarray(policy.probs, dtype=float)
+    src, ks, dst = _edge_arrays(hlm)
+    w = probs[src, ks] * p[ks]
+    pos = w > 0
+    src, ks, dst, w = src[pos], ks[pos], dst[pos], w[pos]
+    # States that reach the goal with positive probability: backward search from the goal.
+    preds: list[list[int]] = [[] for _ in range(n)]
+    for a, b in zip(src, dst, strict=True):
+        preds[b].append(int(a))
+    live = np.zeros(n, bool)
+    live[hlm.goal] = True
+    stack = [hlm.goal]
+    while stack:
+        t = stack.pop()
+        for s in preds[t]:
+            if not live[s]:
+                live[s] = True
+                stack.append(s)
+    values = np.zeros(n)
+    values[hlm.goal] = 1.0
+    unknown = np.flatnonzero(live & (np.arange(n) != hlm.goal))
+    if len(unknown):
+        pos_of = -np.ones(n, dtype=np.int64)
+        pos_of[unknown] = np.arange(len(unknown))
+        to_goal = dst == hlm.goal
+        inner = live[src] & live[dst] & ~to_goal & (src != hlm.goal)
+        a = sp.identity(len(unknown), format="csr") - sp.csr_matrix(
+            (w[inner], (pos_of[src[inner]], pos_of[dst[inner]])), shape=(len(unknown), len(unknown))
+        )
+        b = np.bincount(pos_of[src[to_goal & live[src]]], weights=w[to_goal & live[src]], minlength=len(unknown))
+        values[unknown] = np.atleast_1d(spsolve(a.tocsc(), b))
+    return values
+
+
+def success_probability(hlm: HLM, p, policy: MetaPolicy) -> float:
+    """P(reach goal) from the initial class under `policy` with parameters p."""
+    return float(evaluate(hlm, p, policy)[hlm.initial])
