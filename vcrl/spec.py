@@ -191,6 +191,15 @@ def _check_probability(x: float, what: str, exc: type[SpecError]) -> None:
         raise exc(f"{what} must be a number in [0, 1], got {x!r}")
 
 
+def entry_index(subsystems) -> dict[State, tuple[int, ...]]:
+    """State -> positions of the subsystems whose entry set holds it, in order."""
+    out: dict[State, list[int]] = {}
+    for k, c in enumerate(subsystems):
+        for s in c.entry:
+            out.setdefault(s, []).append(k)
+    return {s: tuple(v) for s, v in out.items()}
+
+
 def validate(spec: Spec) -> Spec:
     """Check every assumption of Sections 3.2-3.3 and return the spec unchanged.
 
@@ -222,10 +231,16 @@ def validate(spec: Spec) -> Spec:
     _check_probability(spec.task.delta, "delta", DeltaError)
 
     # Composability (Section 3.2): F_i is a subset of I_j, or disjoint from it.
+    # Count, for each exit set, how many of its states each entry set holds.
+    holders = entry_index(subs)
     for ci in subs:
-        for cj in subs:
-            common = ci.exit & cj.entry
-            if common and not ci.exit <= cj.entry:
+        hits: dict[int, int] = {}
+        for s in ci.exit:
+            for j in holders.get(s, ()):
+                hits[j] = hits.get(j, 0) + 1
+        for j in sorted(hits):
+            if hits[j] != len(ci.exit):
+                cj = subs[j]
                 raise CompositionError(
                     f"subsystems '{ci.name}' and '{cj.name}' are not composable: "
                     f"the exit set of '{ci.name}' meets the entry set of '{cj.name}' without lying inside it"

@@ -18,7 +18,7 @@ from functools import cached_property
 
 import numpy as np
 
-from vcrl.spec import Spec, State, validate
+from vcrl.spec import Spec, State, entry_index, validate
 
 GOAL = "goal"
 FAIL = "fail"
@@ -88,11 +88,11 @@ class HLM:
         """The HLM state (equivalence class) of an environment state."""
         if state in self.spec.task.target:
             return self.goal
-        key = tuple(c.name for c in self.spec.subsystems if state in c.entry)
-        for s in self.states:
-            if s.kind == "class" and s.available == key:
-                return s.index
-        return self.fail
+        return self._class_index.get(state, self.fail)
+
+    @cached_property
+    def _class_index(self) -> dict[State, int]:
+        return {x: s.index for s in self.states if s.kind == "class" for x in s.states}
 
     def params(self, p) -> np.ndarray:
         """Parameters as an array in subsystem order, from an array or a name -> value mapping."""
@@ -131,36 +131,30 @@ def build_hlm(spec: Spec) -> HLM:
         mentioned |= c.entry | c.exit
 
     # Group every mentioned non-target state by the set of entry sets holding it.
-    groups: dict[tuple[str, ...], set] = {}
+    holders = entry_index(subs)
+    names = tuple(c.name for c in subs)
+    groups: dict[tuple[int, ...], set] = {}
     for s in mentioned:
-        if s in target:
-            continue
-        key = tuple(c.name for c in subs if s in c.entry)
-        if key:
-            groups.setdefault(key, set()).add(s)
+        if s not in target and s in holders:
+            groups.setdefault(holders[s], set()).add(s)
 
-    # Deterministic order: the initial class first, then by the first subsystem's position.
-    init_key = tuple(c.name for c in subs if spec.task.initial_state in c.entry)
-    pos = {c.name: k for k, c in enumerate(subs)}
-    keys = sorted(groups, key=lambda key: (key != init_key, [pos[n] for n in key]))
-    states = [HLMState(i, key, frozenset(groups[key])) for i, key in enumerate(keys)]
+    # Deterministic order: the initial class first, then by subsystem position.
+    init_key = holders[spec.task.initial_state]
+    keys = sorted(groups, key=lambda key: (key != init_key, key))
+    states = [HLMState(i, tuple(names[k] for k in key), frozenset(groups[key])) for i, key in enumerate(keys)]
     key_index = {key: i for i, key in enumerate(keys)}
     goal = len(states)
     states.append(HLMState(goal, (), frozenset(target), kind=GOAL))
     fail = len(states)
-    fail_states = frozenset(s for s in mentioned if s not in target and not any(s in c.entry for c in subs))
+    fail_states = frozenset(s for s in mentioned if s not in target and s not in holders)
     states.append(HLMState(fail, (), fail_states, kind=FAIL))
 
     succ = np.empty(len(subs), dtype=np.int64)
     for k, c in enumerate(subs):
         rep = next(iter(c.exit))  # composability makes the class independent of the representative
-        if rep in target:
-            succ[k] = goal
-        else:
-            key = tuple(d.name for d in subs if rep in d.entry)
-            succ[k] = key_index.get(key, fail)
+        succ[k] = goal if rep in target else key_index.get(holders.get(rep, ()), fail)
 
-    actions = [tuple(pos[n] for n in s.available) for s in states]
+    actions = list(keys) + [(), ()]
     sources: list[list[int]] = [[] for _ in subs]
     for s, acts in enumerate(actions):
         for k in acts:

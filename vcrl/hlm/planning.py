@@ -23,26 +23,46 @@ from vcrl.hlm.model import HLM
 
 @dataclass(frozen=True)
 class MetaPolicy:
-    """A stationary HLM policy: probs[s, k] is the probability of running subsystem k in state s."""
+    """A stationary HLM policy: rows[s] maps subsystem index -> probability of running it in state s.
 
-    probs: np.ndarray
+    Construct it from such rows, or from a dense (n_states, n_subsystems)
+    array of probabilities (`MetaPolicy(array)`); `probs` gives the dense view.
+    Rows are sparse so that HLMs with thousands of subsystems stay small.
+    """
+
+    rows: tuple
+
+    def __post_init__(self):
+        rows = self.rows
+        if isinstance(rows, np.ndarray):
+            rows = tuple({int(k): float(v) for k, v in enumerate(r) if v > 0} for r in rows)
+        object.__setattr__(self, "rows", tuple(dict(r) for r in rows))
 
     @classmethod
     def deterministic(cls, hlm: HLM, choice: dict[int, str | int]) -> MetaPolicy:
         """From a map HLM state -> subsystem (name or index); states left out choose nothing."""
-        probs = np.zeros((hlm.n_states, hlm.n_subsystems))
+        rows: list[dict[int, float]] = [{} for _ in range(hlm.n_states)]
         for s, c in choice.items():
             k = hlm.index[c] if isinstance(c, str) else int(c)
             if k not in hlm.actions[s]:
                 raise ValueError(f"subsystem '{hlm.names[k]}' is not available in HLM state {hlm.states[s].label}")
-            probs[s, k] = 1.0
-        return cls(probs)
+            rows[s] = {k: 1.0}
+        return cls(tuple(rows))
+
+    @property
+    def probs(self) -> np.ndarray:
+        """Dense (n_states, n_subsystems) view; n_subsystems is taken as the largest index + 1 if unknown."""
+        n = 1 + max((k for r in self.rows for k in r), default=-1)
+        out = np.zeros((len(self.rows), n))
+        for s, r in enumerate(self.rows):
+            for k, v in r.items():
+                out[s, k] = v
+        return out
 
     def choice(self, s: int) -> int | None:
         """The subsystem index chosen deterministically in state s, or None."""
-        row = self.probs[s]
-        k = int(np.argmax(row))
-        return k if row[k] == 1.0 else None
+        r = self.rows[s]
+        return next(iter(r)) if len(r) == 1 and next(iter(r.values())) == 1.0 else None
 
     def path(self, hlm: HLM, start: int | None = None) -> tuple[str, ...]:
         """Subsystems run from `start` (default: the initial class) under this deterministic policy.
@@ -93,9 +113,11 @@ class ShortestPathGraph:
         n = hlm.n_states
         pair = self.src * n + self.dst
         self.starts = np.flatnonzero(np.r_[True, pair[1:] != pair[:-1]]) if len(pair) else np.zeros(0, np.int64)
+        self.group_of = {(int(a), int(b)): g for g, (a, b) in enumerate(zip(self.src[self.starts], self.dst[self.starts]))}
 
-    def query(self, weights: np.ndarray, reverse: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
-        """Distances to the goal (reverse=True) or from the initial class, predecessors and best subsystem per pair.
+    def query(self, weights: np.ndarray, reverse: bool = True):
+        """Distances to the goal (reverse=True) or from the initial class, predecessors, and a lookup
+        best(s, t) of the lightest subsystem leading from class s to class t.
 
         `weights[k]` >= 0 is the length of subsystem k; np.inf removes it.
         """
@@ -104,7 +126,7 @@ class ShortestPathGraph:
         if len(w) == 0:
             dist = np.full(n, np.inf)
             dist[self.hlm.goal if reverse else self.hlm.initial] = 0.0
-            return dist, np.full(n, -9999), {}
+            return dist, np.full(n, -9999), None
         mins = np.minimum.reduceat(w, self.starts)
         # index of the lightest (first, by subsystem order) edge of each parallel group
         group = np.repeat(np.arange(len(self.starts)), np.diff(np.r_[self.starts, len(w)]))
@@ -113,7 +135,10 @@ class ShortestPathGraph:
         np.minimum.at(first, group[is_min], is_min)
         keep = np.isfinite(mins)
         s, t = self.src[self.starts][keep], self.dst[self.starts][keep]
-        best = {(int(a), int(b)): int(self.ks[e]) for a, b, e in zip(s, t, first[keep], strict=True)}
+
+        def best(a: int, b: int) -> int:
+            return int(self.ks[first[self.group_of[(a, b)]]])
+
         rows, cols = (t, s) if reverse else (s, t)
         g = sp.csr_matrix((mins[keep], (rows, cols)), shape=(n, n))
         origin = self.hlm.goal if reverse else self.hlm.initial
@@ -129,7 +154,7 @@ class ShortestPathGraph:
         out, t = [], hlm.goal
         while t != hlm.initial:
             s = int(pred[t])
-            out.append(best[(s, t)])
+            out.append(best(s, t))
             t = s
         return float(dist[hlm.goal]), out[::-1]
 
@@ -149,20 +174,24 @@ def max_reach(hlm: HLM, p, graph: ShortestPathGraph | None = None) -> Plan:
     # pred[s] is the next class on the shortest path from s to the goal.
     values = np.zeros(hlm.n_states)
     values[hlm.goal] = 1.0
+    done = np.zeros(hlm.n_states, bool)
+    done[hlm.goal] = True
     choice: dict[int, int] = {}
-    for s in np.argsort(dist, kind="stable"):
-        s = int(s)
-        if s == hlm.goal or not np.isfinite(dist[s]):
-            continue
-        t = int(pred[s])
-        k = best[(s, t)]
-        choice[s] = k
-        values[s] = p[k] * values[t]
-    policy = MetaPolicy.deterministic(hlm, choice)
+    for s in np.flatnonzero(np.isfinite(dist)):
+        chain = []  # walk the tree towards the goal until a state with a known value
+        while not done[s]:
+            chain.append(int(s))
+            s = int(pred[s])
+        for s in reversed(chain):
+            t = int(pred[s])
+            choice[s] = best(s, t)
+            values[s] = p[choice[s]] * values[t]
+            done[s] = True
     # Classes that cannot reach the goal still get a (useless) deterministic choice.
     for s, acts in enumerate(hlm.actions):
         if acts and s not in choice:
-            policy.probs[s, acts[0]] = 1.0
+            choice[s] = acts[0]
+    policy = MetaPolicy.deterministic(hlm, choice)
     return Plan(float(values[hlm.initial]), values, policy, policy.path(hlm))
 
 
@@ -175,9 +204,10 @@ def evaluate(hlm: HLM, p, policy: MetaPolicy) -> np.ndarray:
     """
     p = hlm.params(p)
     n = hlm.n_states
-    probs = np.asarray(policy.probs, dtype=float)
+    if len(policy.rows) != n:
+        raise ValueError(f"the meta-policy has {len(policy.rows)} rows, the HLM {n} states")
     src, ks, dst = _edge_arrays(hlm)
-    w = probs[src, ks] * p[ks]
+    w = np.array([policy.rows[a].get(k, 0.0) for a, k in zip(src, ks, strict=True)]) * p[ks]
     pos = w > 0
     src, ks, dst, w = src[pos], ks[pos], dst[pos], w[pos]
     # States that reach the goal with positive probability: backward search from the goal.

@@ -1,0 +1,70 @@
+"""The reference tabular model of a layout: exact slip dynamics over every non-wall state.
+
+This is the model that exact verification uses, and the one the MiniGrid and
+JAX environments are tested against.  It is written independently of both.
+
+Actions: 0 turn left (d -> d - 1 mod 4), 1 turn right (d -> d + 1 mod 4),
+2 forward (into a wall: no change).  Directions: 0 east (+x), 1 south (+y),
+2 west (-x), 3 north (-y).  Lava states are absorbing.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from vcrl.envs.layout import LAVA, WALL, Layout, State, load_layout
+from vcrl.mdp import TabularMDP
+
+ACTIONS = ("left", "right", "forward")
+LEFT, RIGHT, FORWARD = 0, 1, 2
+DX = (1, 0, -1, 0)
+DY = (0, 1, 0, -1)
+
+
+def slip_matrix(p: float, convention: str = "paper") -> np.ndarray:
+    """P[a, b]: the probability that action b happens when action a is chosen.
+
+    `paper`: w.p. p one of the other two actions happens, p/2 each.
+    `uniform` (the authors' code): w.p. p the action is redrawn from all three.
+    """
+    eye = np.eye(3)
+    if convention == "paper":
+        return (1.0 - p) * eye + (p / 2.0) * (1.0 - eye)
+    if convention == "uniform":
+        return (1.0 - p) * eye + (p / 3.0) * np.ones((3, 3))
+    raise ValueError(f"unknown slip convention {convention!r}; use 'paper' or 'uniform'")
+
+
+def move(layout: Layout, state: State, action: int) -> State:
+    """The deterministic result of `action` actually happening in `state` (lava absorbs)."""
+    x, y, d = state
+    cells = layout.cells
+    if cells[x, y] == LAVA:
+        return state
+    if action == LEFT:
+        return (x, y, (d - 1) % 4)
+    if action == RIGHT:
+        return (x, y, (d + 1) % 4)
+    if action == FORWARD:
+        fx, fy = x + DX[d], y + DY[d]
+        return state if cells[fx, fy] == WALL else (fx, fy, d)
+    raise ValueError(f"unknown action {action!r}")
+
+
+def tabular_model(layout: Layout | str | Path) -> TabularMDP:
+    """The layout's MDP over every non-wall (x, y, d), lava included and absorbing.
+
+    Outcome k of (s, a) is "action k happened", with probability slip[a, k]; so
+    next_states[s, :, k] does not depend on a.
+    """
+    layout = load_layout(layout)
+    states = layout.states
+    index = {s: i for i, s in enumerate(states)}
+    n = len(states)
+    outcome = np.array([[index[move(layout, s, b)] for b in range(3)] for s in states], dtype=np.int64)
+    next_states = np.broadcast_to(outcome[:, None, :], (n, 3, 3)).copy()
+    probs = np.broadcast_to(slip_matrix(layout.slip, layout.convention), (n, 3, 3)).copy()
+    absorbing = np.array([layout.cells[x, y] == LAVA for x, y, _ in states], dtype=bool)
+    return TabularMDP(states=states, actions=ACTIONS, next_states=next_states, probs=probs, absorbing=absorbing)

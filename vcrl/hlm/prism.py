@@ -1,0 +1,58 @@
+"""Export the HLM, with its parameters fixed, as a PRISM MDP (for Storm, PRISM and stormpy)."""
+
+from __future__ import annotations
+
+import re
+
+from vcrl.hlm.model import HLM
+
+
+def _identifiers(names: tuple[str, ...]) -> list[str]:
+    """PRISM identifiers for subsystem names: letters, digits and '_', unique, prefixed by 'c_'."""
+    out, used = [], set()
+    for n in names:
+        base = "c_" + re.sub(r"\W", "_", n)
+        ident, k = base, 1
+        while ident in used:
+            k += 1
+            ident = f"{base}_{k}"
+        used.add(ident)
+        out.append(ident)
+    return out
+
+
+def to_prism(hlm: HLM, p) -> str:
+    """The HLM as a PRISM `mdp` with p fixed; labels "goal" and "fail"; check `Pmax=? [F "goal"]`.
+
+    Each subsystem is an action label; its command moves to succ(c) with p_c
+    and to the failure state with 1 - p_c (Section 4.1).
+    """
+    p = hlm.params(p)
+    idents = _identifiers(hlm.names)
+    n = hlm.n_states
+    lines = [
+        "// High-level model exported by vcrl; states are HLM classes, actions are subsystems.",
+        "mdp",
+        "",
+    ]
+    for ident, name, value in zip(idents, hlm.names, p, strict=True):
+        lines.append(f"const double p_{ident} = {float(value)!r}; // {name}")
+    lines += ["", "module hlm", f"  s : [0..{n - 1}] init {hlm.initial};"]
+    for s, k, t in hlm.edges():
+        ident, value = idents[k], float(p[k])
+        branches = []
+        if value > 0:
+            branches.append(f"p_{ident} : (s'={t})")
+        if value < 1:
+            branches.append(f"(1 - p_{ident}) : (s'={hlm.fail})")
+        lines.append(f"  [{ident}] s={s} -> {' + '.join(branches)}; // {hlm.states[s].label}")
+    lines += [
+        f"  [] s={hlm.goal} -> (s'={hlm.goal});",
+        f"  [] s={hlm.fail} -> (s'={hlm.fail});",
+        "endmodule",
+        "",
+        f'label "goal" = s={hlm.goal};',
+        f'label "fail" = s={hlm.fail};',
+        "",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,244 @@
+"""The `exact` backend: a globally optimal solver of (10)-(17) that needs no external solver.
+
+Why it is exact (the argument, proved in docs/exact-decomposition.md):
+
+1. For fixed p, a maximal-reach meta-policy can be taken deterministic and
+   memoryless (Section 4.2), and since every HLM action has a single
+   successor, it follows one simple path P from the initial class.  Its reach
+   probability is prod_{c in P} p_c; a simple path uses each subsystem at most
+   once, because using c twice would visit succ(c) twice.
+2. Lowering p_c to its lower bound l_c off the path leaves that product
+   unchanged and does not raise the objective sum_c (p_c - l_c) (eq. 15).
+   So the optimum is min over simple paths P of
+       OPT(P) = min sum_{c in P} (p_c - l_c)  s.t.  sum_{c in P} log p_c >= log(1 - delta),
+                                                   l_c <= p_c <= u_c,
+   which is convex in p (a linear objective over a convex set, log being concave).
+3. OPT(P) has a closed form (KKT): p_c = clip(mu, l_c, u_c) for one water level mu.
+4. Over paths we use Lagrangian duality: for lambda >= 0,
+       h_P(lambda) = lambda log(1 - delta) + sum_{c in P} g_c(lambda),
+       g_c(lambda) = min_{l_c <= q <= u_c} (q - l_c - lambda log q),
+   and h_P(lambda) <= OPT(P).  g_c >= 0, so min_P h_P(lambda) is a shortest path
+   (Dijkstra), and it lower-bounds the optimum.  We maximise this bound over
+   lambda by bisection on its supergradient, keep every path met as a primal
+   candidate, and close any remaining duality gap by enumerating simple paths
+   in increasing h_P(lambda*) (Yen's algorithm, via networkx) until the next
+   bound reaches the best candidate (Handler and Zang's method for constrained
+   shortest paths).  The result is optimal up to `tol`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from vcrl.hlm.model import HLM
+from vcrl.hlm.planning import ShortestPathGraph, max_reach
+from vcrl.synthesis.result import Decomposition, Infeasibility, Route
+
+PROB_TOL = 1e-12  # slack when comparing reach probabilities
+OBJ_TOL = 1e-9  # optimality gap accepted between the dual bound and the best path
+
+
+def _log(x: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore"):
+        return np.log(x)
+
+
+def allocate(lower: np.ndarray, upper: np.ndarray, log_target: float) -> tuple[np.ndarray, float] | None:
+    """Solve OPT(P) for one path in closed form: (p, cost), or None if the caps make it infeasible.
+
+    Minimises sum(p - lower) subject to sum(log p) >= log_target and
+    lower <= p <= upper.  The KKT conditions give p = clip(mu, lower, upper);
+    the water level mu is found exactly on the segment between breakpoints
+    where sum(log clip(mu)) crosses log_target.
+    """
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    if log_target == -math.inf or _log(lower).sum() >= log_target:
+        return lower.copy(), 0.0
+    top = _log(upper).sum()
+    if top < log_target - PROB_TOL:
+        return None
+    if top <= log_target:  # tight: only the caps themselves reach the target
+        return upper.copy(), float((upper - lower).sum())
+    points = np.unique(np.concatenate([lower, upper]))
+    points = points[points > 0]
+    levels = np.array([_log(np.clip(b, lower, upper)).sum() for b in points])
+    k = int(np.argmax(levels >= log_target))
+    b, prev = points[k], (points[k - 1] if k > 0 else 0.0)
+    free = (lower <= prev) & (upper >= b)
+    fixed = _log(np.where(upper <= prev, upper, lower))[~free].sum()
+    mu = math.exp((log_target - fixed) / int(free.sum()))
+    p = np.clip(mu, lower, upper)
+    return p, float((p - lower).sum())
+
+
+def lagrangian_weights(lam: float, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """g_c(lambda) and log q_c(lambda) with q_c = clip(lambda, l_c, u_c); unusable subsystems (u_c = 0) get inf."""
+    q = np.clip(lam, lower, upper)
+    logq = _log(q)
+    g = np.where(upper > 0, q - lower - lam * np.where(q > 0, logq, 0.0), np.inf)
+    return np.maximum(g, 0.0), logq
+
+
+def _bipartite(hlm: HLM, weights: np.ndarray):
+    """The action graph with one node per (class, subsystem), so parallel subsystems are distinct paths."""
+    import networkx as nx
+
+    g = nx.DiGraph()
+    for s, k, t in hlm.edges():
+        if np.isfinite(weights[k]):
+            g.add_edge(("s", s), ("c", s, k), w=float(weights[k]))
+            g.add_edge(("c", s, k), ("s", t), w=0.0)
+    return g
+
+
+def simple_paths(hlm: HLM, weights: np.ndarray):
+    """Simple paths from the initial class to the goal, lightest first, as subsystem index lists."""
+    import networkx as nx
+
+    g = _bipartite(hlm, weights)
+    src, dst = ("s", hlm.initial), ("s", hlm.goal)
+    if src not in g or dst not in g:
+        return
+    try:
+        for nodes in nx.shortest_simple_paths(g, src, dst, weight="w"):
+            yield [n[2] for n in nodes if n[0] == "c"]
+    except nx.NetworkXNoPath:
+        return
+
+
+def explain_infeasible(hlm: HLM, upper: np.ndarray, required: float, max_routes: int = 5) -> Infeasibility:
+    """The best reach the caps allow and, for the best few routes, the capped subsystems that block them."""
+    with np.errstate(divide="ignore"):
+        weights = np.where(upper > 0, -np.log(np.maximum(upper, 1e-300)), np.inf)
+    routes = []
+    for ks in simple_paths(hlm, weights):
+        routes.append(
+            Route(
+                path=tuple(hlm.names[k] for k in ks),
+                max_success=float(np.prod(upper[ks])),
+                blocking=tuple(hlm.names[k] for k in ks if upper[k] < 1.0),
+            )
+        )
+        if len(routes) >= max_routes:
+            break
+    best = routes[0].max_success if routes else 0.0
+    return Infeasibility(best_success=best, required=required, routes=tuple(routes))
+
+
+class ExactSolver:
+    """Globally optimal decomposition and refinement by path enumeration with Lagrangian bounds."""
+
+    name = "exact"
+
+    def __init__(self, tol: float = OBJ_TOL, max_bisections: int = 200, max_paths: int = 1_000_000):
+        self.tol = tol
+        self.max_bisections = max_bisections
+        self.max_paths = max_paths
+
+    def solve(self, hlm: HLM) -> Decomposition:
+        t0 = time.perf_counter()
+        names = hlm.names
+        lower, upper = hlm.lower, hlm.upper
+        required = 1.0 - hlm.spec.task.delta
+        log_target = math.log(required) if required > 0 else -math.inf
+        graph = ShortestPathGraph(hlm)
+        predicted = max_reach(hlm, lower, graph)
+
+        def done(status, p=None, ks=(), objective=None, reason=None, **stats):
+            path = tuple(names[k] for k in ks)
+            return Decomposition(
+                status=status,
+                objective=objective,
+                requirements=None if p is None else {n: float(v) for n, v in zip(names, p, strict=True)},
+                path=path if p is not None else (reason.routes[0].path if reason and reason.routes else ()),
+                plan_success=None if p is None else float(np.prod(p[list(ks)])) if ks else 1.0,
+                predicted_success=predicted.value,
+                required_success=required,
+                solver=self.name,
+                wall_time_s=time.perf_counter() - t0,
+                reason=reason,
+                stats=stats,
+            )
+
+        if hlm.initial == hlm.goal:
+            return done("optimal", lower.copy(), (), 0.0)
+        capped = max_reach(hlm, upper, graph)
+        if capped.value < required - PROB_TOL:
+            return done("infeasible", reason=explain_infeasible(hlm, upper, required))
+        if predicted.value >= required or log_target == -math.inf:
+            return done("optimal", lower.copy(), [hlm.index[n] for n in predicted.path], 0.0)
+
+        best: list = [math.inf, None, None]  # objective, path (subsystem indices), allocation
+        seen: set[tuple[int, ...]] = set()
+
+        def consider(ks: list[int]) -> None:
+            key = tuple(ks)
+            if key in seen:
+                return
+            seen.add(key)
+            sol = allocate(lower[ks], upper[ks], log_target)
+            if sol is None:
+                return
+            p_path, cost = sol
+            if cost < best[0] - PROB_TOL or (cost <= best[0] + PROB_TOL and len(ks) < len(best[1])):
+                best[:] = [cost, ks, p_path]
+
+        consider([hlm.index[n] for n in capped.path])
+        lower_bound, lam_best = 0.0, None
+
+        def dual(lam: float) -> tuple[float, list[int], float]:
+            g, logq = lagrangian_weights(lam, lower, upper)
+            found = graph.path_from_initial(g)
+            assert found is not None  # the capped route exists, so some path has finite weight
+            length, ks = found
+            consider(ks)
+            return lam * log_target + length, ks, float(logq[ks].sum())
+
+        lo, hi = 0.0, 1.0
+        bisections = 0
+        while True:  # grow hi until the shortest path at hi satisfies the target with q = clip(hi)
+            h, ks, logp = dual(hi)
+            bisections += 1
+            if h > lower_bound:
+                lower_bound, lam_best = h, hi
+            if logp >= log_target or hi > 1e12:
+                break
+            lo, hi = hi, hi * 2
+        while bisections < self.max_bisections and best[0] - lower_bound > self.tol and hi - lo > 1e-15 * hi:
+            mid = 0.5 * (lo + hi)
+            h, ks, logp = dual(mid)
+            bisections += 1
+            if h > lower_bound:
+                lower_bound, lam_best = h, mid
+            if logp >= log_target:
+                hi = mid
+            else:
+                lo = mid
+
+        enumerated = 0
+        if best[0] - lower_bound > self.tol and lam_best is not None:
+            g, _ = lagrangian_weights(lam_best, lower, upper)
+            for ks in simple_paths(hlm, g):
+                enumerated += 1
+                bound = lam_best * log_target + float(g[ks].sum())
+                if bound >= best[0] - self.tol or enumerated > self.max_paths:
+                    break
+                consider(ks)
+        gap = max(0.0, best[0] - lower_bound) if enumerated == 0 else 0.0
+        cost, ks, p_path = best
+        p = lower.copy()
+        p[ks] = p_path
+        return done(
+            "optimal",
+            p,
+            ks,
+            float(cost),
+            bisections=bisections,
+            paths_enumerated=enumerated,
+            candidate_paths=len(seen),
+            dual_gap=gap,
+            proven=enumerated <= self.max_paths,
+        )
