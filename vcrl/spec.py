@@ -282,6 +282,8 @@ def spec_from_dict(data: Any, delta: float | None = None) -> Spec:
         for key in ("name", "entry", "exit", "horizon"):
             if key not in raw:
                 raise SpecFormatError(f"subsystem '{name}' has no '{key}' field")
+        if isinstance(raw["name"], bool) or not isinstance(raw["name"], str | int):
+            raise SpecFormatError(f"subsystem #{k}: 'name' must be a string, got {raw['name']!r}")
         converged = raw.get("converged", False)
         if not isinstance(converged, bool):
             raise SpecFormatError(f"subsystem '{name}': 'converged' must be true or false")
@@ -326,6 +328,14 @@ def load_spec(name_or_path: str | Path, delta: float | None = None) -> Spec:
         raise SpecFormatError(f"spec file not found: {path}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise SpecFormatError(f"cannot read spec file {path}: {exc}") from None
+    # JSON is YAML in principle, but PyYAML (YAML 1.1) reads JSON numbers such
+    # as 1e-05 as strings and rejects tab indentation, so parse JSON as JSON.
+    try:
+        data = json.loads(text)
+    except ValueError:
+        pass
+    else:
+        return spec_from_dict(data, delta=delta)
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

@@ -187,6 +187,31 @@ class Layout:
         return f"{self.source or self.name}: "
 
 
+# -- start distributions ----
+
+
+def start_distribution(
+    layout: Layout, subsystem: str | None = None, weights: Mapping[Any, float] | None = None
+) -> tuple[tuple[tuple[int, int, int], ...], np.ndarray]:
+    """(states, probabilities) an episode starts from: uniform on the entry set, or `weights` normalised.
+
+    `subsystem=None` is task mode: the initial state.  States in `weights` may
+    be any floor states, so a caller can start from one particular state.
+    """
+    if weights is None:
+        states = tuple(sorted(layout.subsystem(subsystem).entry)) if subsystem else (layout.initial_state,)
+        return states, np.full(len(states), 1.0 / len(states))
+    states = tuple(tuple(int(v) for v in s) for s in weights)
+    w = np.array([float(weights[s]) for s in weights], dtype=np.float64)
+    valid = set(layout.states)
+    for s in states:
+        if s not in valid or layout.cells[s[0], s[1]] == LAVA:
+            raise LayoutError(f"start state {list(s)} is not a floor state of layout '{layout.name}'")
+    if not len(w) or np.any(w < 0) or w.sum() <= 0 or not np.all(np.isfinite(w)):
+        raise LayoutError("start weights must be finite, non-negative and not all zero")
+    return states, w / w.sum()
+
+
 # -- checks ----------------------------------------------------------------------
 
 
@@ -308,6 +333,16 @@ def _state_set(value: Any, what: str, where: str, keywords: Mapping[str, frozens
     return frozenset(out)
 
 
+def _number(value: Any) -> Any:
+    """PyYAML reads exponent floats without a dot (1e-3) as strings; read those as numbers."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
 def _map_rows(value: Any, where: str) -> tuple[str, ...]:
     if isinstance(value, str):
         rows = value.strip("\n").split("\n")
@@ -340,9 +375,9 @@ def layout_from_dict(data: Any, source: str = "") -> Layout:
             raise LayoutError(f"{where}unknown slip fields: {', '.join(sorted(map(str, unknown)))}")
         if "probability" not in slip:
             raise LayoutError(f"{where}the slip has no 'probability' field")
-        p, convention = slip["probability"], slip.get("convention", "paper")
+        p, convention = _number(slip["probability"]), slip.get("convention", "paper")
     else:
-        p, convention = slip, "paper"
+        p, convention = _number(slip), "paper"
 
     _check_rows(rows, where)  # first, so that later messages can rely on the map
     if "initial_state" in data:
@@ -389,7 +424,7 @@ def layout_from_dict(data: Any, source: str = "") -> Layout:
                 horizon=h,
             )
         )
-    delta = data.get("delta", 0.05)
+    delta = _number(data.get("delta", 0.05))
     if isinstance(delta, bool) or not isinstance(delta, int | float) or not 0.0 <= delta <= 1.0:
         raise LayoutError(f"{where}delta must be a number in [0, 1], got {delta!r}")
     task_h = data.get("task_horizon")

@@ -11,7 +11,7 @@ def _identifiers(names: tuple[str, ...]) -> list[str]:
     """PRISM identifiers for subsystem names: letters, digits and '_', unique, prefixed by 'c_'."""
     out, used = [], set()
     for n in names:
-        base = "c_" + re.sub(r"\W", "_", n)
+        base = "c_" + re.sub(r"[^A-Za-z0-9_]", "_", n)
         ident, k = base, 1
         while ident in used:
             k += 1
@@ -19,6 +19,11 @@ def _identifiers(names: tuple[str, ...]) -> list[str]:
         used.add(ident)
         out.append(ident)
     return out
+
+
+def _comment(text: str) -> str:
+    """Text safe inside a one-line PRISM comment: no line breaks."""
+    return re.sub(r"[\r\n\x0b\x0c\x1c-\x1e\x85\u2028\u2029]", " ", text)
 
 
 def to_prism(hlm: HLM, p) -> str:
@@ -36,7 +41,7 @@ def to_prism(hlm: HLM, p) -> str:
         "",
     ]
     for ident, name, value in zip(idents, hlm.names, p, strict=True):
-        lines.append(f"const double p_{ident} = {float(value)!r}; // {name}")
+        lines.append(f"const double p_{ident} = {float(value)!r}; // {_comment(name)}")
     lines += ["", "module hlm", f"  s : [0..{n - 1}] init {hlm.initial};"]
     for s, k, t in hlm.edges():
         ident, value = idents[k], float(p[k])
@@ -45,7 +50,7 @@ def to_prism(hlm: HLM, p) -> str:
             branches.append(f"p_{ident} : (s'={t})")
         if value < 1:
             branches.append(f"(1 - p_{ident}) : (s'={hlm.fail})")
-        lines.append(f"  [{ident}] s={s} -> {' + '.join(branches)}; // {hlm.states[s].label}")
+        lines.append(f"  [{ident}] s={s} -> {' + '.join(branches)}; // {_comment(hlm.states[s].label)}")
     lines += [
         f"  [] s={hlm.goal} -> (s'={hlm.goal});",
         f"  [] s={hlm.fail} -> (s'={hlm.fail});",

@@ -133,10 +133,58 @@ class ExactSolver:
 
     name = "exact"
 
-    def __init__(self, tol: float = OBJ_TOL, max_bisections: int = 200, max_paths: int = 1_000_000):
+    def __init__(self, tol: float = OBJ_TOL, max_bisections: int = 200, max_expansions: int = 5_000_000):
         self.tol = tol
         self.max_bisections = max_bisections
-        self.max_paths = max_paths
+        self.max_expansions = max_expansions
+
+    def _branch_and_bound(self, hlm, graph, lower, upper, log_target, lam_star, best, consider) -> int:
+        """Close the duality gap: best-first search over simple paths from the initial class.
+
+        A partial path Q ending in class s is bounded, for every lambda_k on a
+        grid around lambda*, by lambda_k log(1 - delta) + sum_Q g(lambda_k) +
+        d_k(s), where d_k(s) is the shortest Lagrangian distance from s to the
+        goal; every completion of Q costs at least the largest of these bounds.
+        The search stops when the smallest open bound reaches the best path found.
+        Returns the number of expanded partial paths.
+        """
+        import heapq
+
+        lams = np.unique(np.concatenate([lam_star * np.exp(np.linspace(-3.0, 3.0, 25)), np.linspace(0.05, 1.0, 20)]))
+        weights = np.stack([lagrangian_weights(lam, lower, upper)[0] for lam in lams])  # (K, n_subsystems)
+        to_goal = np.stack([graph.query(w, reverse=True)[0] for w in weights])  # (K, n_states)
+        base = lams * log_target
+        actions = [np.array(a, dtype=np.int64) for a in hlm.actions]
+        succ = hlm.succ
+        g0 = np.zeros(len(lams))
+        start = hlm.initial
+        heap = [(float(np.max(base + to_goal[:, start])), 0, start, g0, 1 << start, None)]
+        counter, expanded = 1, 0
+        while heap:
+            bound, _, s, g_acc, visited, trail = heapq.heappop(heap)
+            if bound >= best[0] - self.tol or expanded >= self.max_expansions:
+                break
+            if s == hlm.goal:
+                ks = []
+                while trail is not None:
+                    k, trail = trail
+                    ks.append(k)
+                consider(ks[::-1])
+                continue
+            expanded += 1
+            acts = actions[s]
+            if len(acts) == 0:
+                continue
+            nxt = succ[acts]
+            g_new = g_acc[:, None] + weights[:, acts]  # (K, n_acts)
+            bounds = np.max(base[:, None] + g_new + to_goal[:, nxt], axis=0)
+            for j in np.flatnonzero(np.isfinite(bounds) & (bounds < best[0] - self.tol)):
+                t = int(nxt[j])
+                if visited >> t & 1:
+                    continue  # simple paths only
+                heapq.heappush(heap, (float(bounds[j]), counter, t, g_new[:, j], visited | (1 << t), (int(acts[j]), trail)))
+                counter += 1
+        return expanded
 
     def solve(self, hlm: HLM) -> Decomposition:
         t0 = time.perf_counter()
@@ -218,16 +266,9 @@ class ExactSolver:
             else:
                 lo = mid
 
-        enumerated = 0
+        expanded = 0
         if best[0] - lower_bound > self.tol and lam_best is not None:
-            g, _ = lagrangian_weights(lam_best, lower, upper)
-            for ks in simple_paths(hlm, g):
-                enumerated += 1
-                bound = lam_best * log_target + float(g[ks].sum())
-                if bound >= best[0] - self.tol or enumerated > self.max_paths:
-                    break
-                consider(ks)
-        gap = max(0.0, best[0] - lower_bound) if enumerated == 0 else 0.0
+            expanded = self._branch_and_bound(hlm, graph, lower, upper, log_target, lam_best, best, consider)
         cost, ks, p_path = best
         p = lower.copy()
         p[ks] = p_path
@@ -237,8 +278,8 @@ class ExactSolver:
             ks,
             float(cost),
             bisections=bisections,
-            paths_enumerated=enumerated,
+            dual_gap=max(0.0, best[0] - lower_bound),
+            expanded=expanded,
             candidate_paths=len(seen),
-            dual_gap=gap,
-            proven=enumerated <= self.max_paths,
+            proven=expanded <= self.max_expansions,
         )

@@ -1,0 +1,307 @@
+"""Shared fixtures and independent oracles for the high-level-model tests.
+
+Nothing here calls the planner or the solvers under test: the oracles below
+work from the HLM's raw structure (classes, available subsystems, succ) and
+from first principles (Markov-chain reach probabilities by a linear solve,
+enumeration of all deterministic memoryless policies, enumeration of simple
+paths by depth-first search, and a generic NLP solver per path).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from scipy.optimize import minimize
+
+REPO = Path(__file__).resolve().parent.parent
+LABYRINTH_YAML = REPO / "vcrl" / "data" / "labyrinth-hlm.yaml"
+
+LEFT = ("c0", "c4", "c5", "c9")
+RIGHT = ("c1", "c3", "c8", "c10", "c11")
+
+
+# ---------------------------------------------------------------- specs
+
+
+def labyrinth_dict() -> dict:
+    """The bundled labyrinth spec as plain data, read with PyYAML directly."""
+    return yaml.safe_load(LABYRINTH_YAML.read_text())
+
+
+def sub(name, entry, exit, horizon=10, **kw) -> dict:
+    return {"name": name, "entry": list(entry), "exit": list(exit), "horizon": horizon, **kw}
+
+
+def spec_dict(subsystems, initial="s0", target=("g",), delta=0.05) -> dict:
+    return {"initial_state": initial, "target": list(target), "delta": delta, "subsystems": list(subsystems)}
+
+
+def write(tmp_path: Path, data, name="spec.yaml", fmt="yaml") -> Path:
+    p = tmp_path / name
+    if fmt == "json":
+        p.write_text(json.dumps(data, indent=2))
+    elif fmt == "raw":
+        p.write_text(data)
+    else:
+        p.write_text(yaml.safe_dump(data))
+    return p
+
+
+# ---------------------------------------------------------------- oracles: reach probabilities
+
+
+def transition_matrix(hlm, p, rows) -> np.ndarray:
+    """The Markov chain induced by a stationary meta-policy, built from the HLM's raw structure.
+
+    rows[s] maps subsystem index -> probability; subsystem k moves to succ[k]
+    w.p. p_k, else to the failure class.  Unused probability mass (a row that
+    sums to less than one) also goes to the failure class.  Goal and fail are absorbing.
+    """
+    n = hlm.n_states
+    P = np.zeros((n, n))
+    for s in range(n):
+        if s in (hlm.goal, hlm.fail):
+            P[s, s] = 1.0
+            continue
+        mass = 0.0
+        for k, w in rows[s].items():
+            assert k in hlm.actions[s]
+            P[s, int(hlm.succ[k])] += w * p[k]
+            P[s, hlm.fail] += w * (1.0 - p[k])
+            mass += w
+        P[s, hlm.fail] += 1.0 - mass
+    return P
+
+
+def reach_probabilities(P: np.ndarray, goal: int) -> np.ndarray:
+    """P(eventually reach `goal`) in a finite Markov chain: graph precomputation plus a dense solve."""
+    n = len(P)
+    can = np.zeros(n, bool)
+    can[goal] = True
+    changed = True
+    while changed:
+        changed = False
+        for s in range(n):
+            if not can[s] and np.any((P[s] > 0) & can):
+                can[s] = changed = True
+    x = np.zeros(n)
+    x[goal] = 1.0
+    rest = [s for s in range(n) if can[s] and s != goal]
+    if rest:
+        A = np.eye(len(rest)) - P[np.ix_(rest, rest)]
+        b = P[rest, goal]
+        x[rest] = np.linalg.solve(A, b)
+    return x
+
+
+def policy_values(hlm, p, rows) -> np.ndarray:
+    return reach_probabilities(transition_matrix(hlm, np.asarray(p, float), rows), hlm.goal)
+
+
+def deterministic_policies(hlm):
+    """Every deterministic memoryless meta-policy, as per-state rows."""
+    choosers = [s for s in range(hlm.n_states) if hlm.actions[s]]
+    for combo in itertools.product(*(hlm.actions[s] for s in choosers)):
+        rows = [{} for _ in range(hlm.n_states)]
+        for s, k in zip(choosers, combo):
+            rows[s] = {k: 1.0}
+        yield rows
+
+
+def n_deterministic_policies(hlm) -> int:
+    return math.prod(len(a) for a in hlm.actions if a)
+
+
+def brute_max_reach(hlm, p) -> np.ndarray:
+    """Optimal reach probability of every HLM state: the best deterministic memoryless policy, per state."""
+    best = np.zeros(hlm.n_states)
+    for rows in deterministic_policies(hlm):
+        best = np.maximum(best, policy_values(hlm, p, rows))
+    return best
+
+
+def bellman_max_reach(hlm, p) -> np.ndarray:
+    """Optimal reach probabilities by Bellman iteration on the full MDP (succ w.p. p, fail w.p. 1 - p).
+
+    From V = [goal] the k-th iterate is the best reach within k steps; every
+    HLM action has one non-failure successor, so an optimal route is simple
+    and n_states iterations are exact.
+    """
+    p = np.asarray(p, float)
+    v = np.zeros(hlm.n_states)
+    v[hlm.goal] = 1.0
+    for _ in range(hlm.n_states + 1):
+        new = v.copy()
+        for s, acts in enumerate(hlm.actions):
+            if s in (hlm.goal, hlm.fail) or not acts:
+                continue
+            new[s] = max(p[k] * v[int(hlm.succ[k])] + (1 - p[k]) * v[hlm.fail] for k in acts)
+        if np.array_equal(new, v):
+            break
+        v = new
+    return v
+
+
+# ---------------------------------------------------------------- oracles: decomposition
+
+
+def simple_routes(hlm) -> list[tuple[int, ...]]:
+    """Every route from the initial class to the goal that visits no class twice (own DFS)."""
+    out = []
+
+    def dfs(s, visited, path):
+        for k in hlm.actions[s]:
+            t = int(hlm.succ[k])
+            if t == hlm.goal:
+                out.append(tuple(path + [k]))
+            elif t != hlm.fail and t not in visited:
+                dfs(t, visited | {t}, path + [k])
+
+    if hlm.initial == hlm.goal:
+        return [()]
+    dfs(hlm.initial, {hlm.initial}, [])
+    return out
+
+
+def route_optimum(lower, upper, required) -> float | None:
+    """min sum(p - l) s.t. prod p >= required, l <= p <= u, by SLSQP in log space; None if infeasible."""
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    if len(lower) == 0:
+        return 0.0 if required <= 1.0 else None
+    if np.prod(upper) < required * (1 - 1e-12):
+        return None
+    if np.prod(lower) >= required:
+        return 0.0
+    L = math.log(required)
+    lo = np.log(np.maximum(lower, 1e-12))
+    hi = np.log(upper)
+    res = minimize(
+        lambda y: float(np.exp(y).sum()),
+        x0=hi.copy(),
+        jac=lambda y: np.exp(y),
+        bounds=list(zip(lo, hi)),
+        constraints=[{"type": "ineq", "fun": lambda y: y.sum() - L, "jac": lambda y: np.ones_like(y)}],
+        method="SLSQP",
+        options={"ftol": 1e-15, "maxiter": 1000},
+    )
+    y = np.clip(res.x, lo, hi)
+    if y.sum() < L - 1e-9:  # SLSQP came back slightly infeasible: the start point is a safe answer
+        y = hi
+    return float(np.exp(y).sum() - lower.sum())
+
+
+def brute_decomposition(hlm) -> tuple[str, float | None]:
+    """Status and optimal objective of the decomposition, by enumerating simple routes."""
+    lower, upper = hlm.lower, hlm.upper
+    required = 1.0 - hlm.spec.task.delta
+    costs = []
+    for ks in simple_routes(hlm):
+        ks = list(ks)
+        c = route_optimum(lower[ks], upper[ks], required)
+        if c is not None:
+            costs.append(c)
+    if not costs:
+        return "infeasible", None
+    return "optimal", min(costs)
+
+
+# ---------------------------------------------------------------- Storm
+
+
+def storm_pmax(prism_text: str) -> float:
+    """Pmax=? [F "goal"] by Storm, with an exact-enough solver (policy iteration, precision 1e-12)."""
+    stormpy = pytest.importorskip("stormpy")
+    import stormpy.environments as E
+
+    with tempfile.NamedTemporaryFile("w", suffix=".prism", delete=False) as f:
+        f.write(prism_text)
+        path = f.name
+    try:
+        prog = stormpy.parse_prism_program(path)
+        props = stormpy.parse_properties('Pmax=? [F "goal"]', prog)
+        model = stormpy.build_model(prog, props)
+        env = E.Environment()
+        mm = env.solver().min_max()
+        mm.method = E.MinMaxMethod.POLICY_ITERATION
+        mm.precision = E.Rational(1e-12)
+        res = stormpy.model_checking(model, props[0], environment=env)
+        return float(res.get_value(model.initial_states[0]))
+    finally:
+        Path(path).unlink(missing_ok=True)
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def run_cli(*args, cwd=None, env=None):
+    """Run `python -m vcrl.cli ARGS` as a subprocess; returns the CompletedProcess."""
+    import os
+
+    e = dict(os.environ)
+    e["COLUMNS"] = "200"
+    e.update(env or {})
+    return subprocess.run(
+        [sys.executable, "-m", "vcrl.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd or REPO,
+        env=e,
+        timeout=120,
+    )
+
+
+@pytest.fixture
+def labyrinth():
+    from vcrl.spec import load_spec
+
+    return load_spec(LABYRINTH_YAML)
+
+
+# ---------------------------------------------------------------- hypothesis: small random specs
+
+from hypothesis import strategies as st  # noqa: E402
+
+PROB = st.one_of(st.just(0.0), st.just(1.0), st.floats(0.0, 1.0, allow_nan=False))
+
+
+@st.composite
+def small_spec_dicts(draw, max_locations=4, max_subsystems=6, estimates=True):
+    """Composable specs built from whole 'locations' (1-2 states each): cycles, dead ends, shared entries.
+
+    An independent generator (not vcrl.hlm.generate): subsystem 0 starts at
+    location 0, which holds the initial state (0, 0), and the last one exits
+    into the target, so every draw is a valid spec.
+    """
+    m = draw(st.integers(1, max_locations))
+    sizes = [draw(st.integers(1, 2)) for _ in range(m)]
+    locs = [[[i, j] for j in range(sizes[i])] for i in range(m)]
+    n = draw(st.integers(1, max_subsystems))
+    subs = []
+    for k in range(n):
+        a = 0 if k == 0 else draw(st.integers(0, m - 1))
+        entry = list(locs[a])
+        if draw(st.booleans()) and draw(st.booleans()):
+            b = draw(st.integers(0, m - 1))
+            if b != a:
+                entry += locs[b]
+        kind = "target" if k == n - 1 else draw(st.sampled_from(["loc", "loc", "target", "dead"]))
+        if kind == "target":
+            exit_ = [["goal", 0], ["goal", 1]]
+        elif kind == "dead":
+            exit_ = [["dead", k]]
+        else:
+            exit_ = list(locs[draw(st.integers(0, m - 1))])
+        est = draw(st.one_of(st.just(0.0), st.floats(0.0, 1.0, allow_nan=False))) if estimates else 0.0
+        conv = draw(st.booleans()) if estimates else False
+        subs.append({"name": f"k{k}", "entry": entry, "exit": exit_, "horizon": 5, "estimate": est, "converged": conv})
+    delta = draw(st.floats(0.0, 1.0, allow_nan=False))
+    return {"initial_state": [0, 0], "target": [["goal", 0], ["goal", 1]], "delta": delta, "subsystems": subs}

@@ -1,0 +1,93 @@
+"""PRISM export: Storm's Pmax on the exported model equals vcrl's max_reach (and the brute-force oracle)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import brute_max_reach, n_deterministic_policies, spec_dict, storm_pmax, sub
+
+from vcrl.hlm import build_hlm, max_reach
+from vcrl.hlm.generate import random_spec
+from vcrl.hlm.prism import to_prism
+from vcrl.spec import spec_from_dict
+
+stormpy = pytest.importorskip("stormpy")
+
+
+def random_p(rng, n):
+    p = rng.random(n)
+    r = rng.random(n)
+    p[r < 0.1] = 0.0
+    p[(r >= 0.1) & (r < 0.2)] = 1.0
+    return p
+
+
+def test_labyrinth_export(labyrinth):
+    h = build_hlm(labyrinth)
+    p = np.full(12, 0.95 ** 0.25)
+    text = to_prism(h, p)
+    assert "mdp" in text.splitlines()
+    assert 'label "goal"' in text and 'label "fail"' in text
+    v = storm_pmax(text)
+    assert v == pytest.approx(max_reach(h, p).value, abs=1e-9)
+    assert v == pytest.approx(0.95, abs=1e-9)
+
+
+def test_labyrinth_export_right_route(labyrinth):
+    h = build_hlm(labyrinth)
+    p = {n: 0.99 for n in h.names} | {"c4": 0.5, "c2": 1.0, "c6": 1.0, "c7": 1.0}
+    v = storm_pmax(to_prism(h, p))
+    assert v == pytest.approx(0.99**5, abs=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(25))
+def test_storm_equals_max_reach_on_random_hlms(seed):
+    rng = np.random.default_rng(seed)
+    spec = random_spec(int(rng.integers(2, 16)), seed=7000 + seed, p_back=0.3, p_dead=0.2, p_shared=0.3)
+    h = build_hlm(spec)
+    p = random_p(rng, h.n_subsystems)
+    v = storm_pmax(to_prism(h, p))
+    assert v == pytest.approx(max_reach(h, p).value, abs=1e-9)
+    if n_deterministic_policies(h) <= 3000:
+        assert v == pytest.approx(brute_max_reach(h, p)[h.initial], abs=1e-9)
+
+
+def test_slow_cycle_is_exact():
+    """A near-certain cycle: value iteration with Storm's default precision would be off by ~1e-7."""
+    d = spec_dict([sub("there", ["s0"], ["m"]), sub("back", ["m"], ["s0"]), sub("out", ["m"], ["g"])])
+    h = build_hlm(spec_from_dict(d))
+    p = [0.999, 0.999, 0.001]
+    v = storm_pmax(to_prism(h, p))
+    assert v == pytest.approx(max_reach(h, p).value, abs=1e-9)
+    assert v == pytest.approx(0.999 * 0.001, abs=1e-12)
+
+
+def test_dead_end_and_extreme_parameters():
+    d = spec_dict(
+        [
+            sub("pit", ["s0"], ["lava"]),
+            sub("sure", ["s0"], ["m"]),
+            sub("never", ["m"], ["g"]),
+            sub("tiny", ["m"], ["g"]),
+        ]
+    )
+    h = build_hlm(spec_from_dict(d))
+    for p in ([0.7, 1.0, 0.0, 1e-05], [1.0, 0.0, 1.0, 1.0], [0.0, 1.0, 1.0, 0.0], [0.3, 0.6, 1e-300, 0.5]):
+        v = storm_pmax(to_prism(h, p))
+        assert v == pytest.approx(max_reach(h, p).value, abs=1e-12)
+        assert v == pytest.approx(brute_max_reach(h, np.array(p))[h.initial], abs=1e-12)
+
+
+def test_awkward_names_give_valid_identifiers():
+    names = ["café", "c-1", "c_1", "c 1", "c_1_2", "1st", "multi\nline", "π"]
+    subs = [sub(n, ["s0"], ["g"]) for n in names]
+    h = build_hlm(spec_from_dict(spec_dict(subs)))
+    p = np.linspace(0.1, 0.8, len(names))
+    text = to_prism(h, p)
+    v = storm_pmax(text)
+    assert v == pytest.approx(0.8, abs=1e-12)
+
+
+def test_initial_class_is_goal():
+    h = build_hlm(spec_from_dict(spec_dict([sub("a", ["g"], ["g"])], initial="g")))
+    assert storm_pmax(to_prism(h, [0.0])) == 1.0

@@ -1,0 +1,708 @@
+"""Exact verification of subsystems and their composition over a tabular MDP.
+
+Three quantities, all computed exactly (up to floating point) from a
+`TabularMDP`, with no sampling:
+
+* sigma_c(s) = P^s(<>_{<=T_c} F_c | pi_c), the probability that subsystem c's
+  policy reaches its exit set within its horizon (Section 3.2), for every
+  entry state; Theorem 1 needs its infimum over I_c (Section 5.1).
+* sigma*_c(s), the best such probability any policy can reach.
+* P^{s_0}(<> F_targ | pi, pi_c1..pi_cm), the success probability of the
+  composed system (Section 3.3): a meta-policy stationary over HLM classes
+  picks a subsystem at each decision state, the subsystem runs until it first
+  reaches its own exit set (a new decision), exhausts its horizon (failure) or
+  enters an absorbing (lava) state (failure); completing a subsystem whose
+  exit set is F_targ is success.
+
+Conventions shared by every function here:
+
+* Lava wins: an absorbing state fails even if it lies in an exit set, and a
+  subsystem started on one fails at once.
+* An entry state that lies in the subsystem's own exit set succeeds at step 0.
+* A meta-policy row that sums to less than 1 stops (fails) with the rest.
+* Subsystem policies are stationary Markov policies over the MDP's states:
+  an (S, A) table of action probabilities, or a callable; see `policy_table`.
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Union
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import breadth_first_order
+from scipy.sparse.linalg import spsolve
+
+from vcrl.hlm.model import HLM, build_hlm
+from vcrl.hlm.planning import MetaPolicy
+from vcrl.mdp import TabularMDP
+from vcrl.spec import Spec, State, Subsystem
+
+PolicyLike = Union[np.ndarray, Callable[[np.ndarray], np.ndarray]]
+_ATOL = 1e-9  # tolerance on probability rows (policy and meta-policy)
+
+
+# --------------------------------------------------------------------------- policies
+
+
+def policy_table(mdp: TabularMDP, policy: PolicyLike, observations: np.ndarray | None = None) -> np.ndarray:
+    """A subsystem policy as an (S, A) table of action probabilities, validated.
+
+    `policy` is either an (S, A) array, or a callable evaluated once on all
+    states at the same time: it receives `observations` (an array whose first
+    axis runs over the MDP's states, e.g. one-hot or (x, y, d) rows) or, when
+    that is None, the int64 state indices `np.arange(S)`, and must return an
+    (S, A) array. Rows must be probability distributions (to 1e-9).
+    """
+    n, a = mdp.n_states, mdp.n_actions
+    if callable(policy):
+        x = np.arange(n, dtype=np.int64) if observations is None else np.asarray(observations)
+        if len(x) != n:
+            raise ValueError(f"observations must have one row per state ({n}), got {len(x)}")
+        table = np.asarray(policy(x), dtype=float)
+    else:
+        table = np.asarray(policy, dtype=float)
+    if table.shape != (n, a):
+        raise ValueError(f"a policy must give an (S, A) = ({n}, {a}) table, got shape {table.shape}")
+    _check_rows(table, "policy")
+    return table
+
+
+def _check_rows(table: np.ndarray, what: str, exact_one: bool = True) -> None:
+    if not np.all(np.isfinite(table)) or np.any(table < -_ATOL):
+        raise ValueError(f"{what} probabilities must be finite and non-negative")
+    sums = table.sum(axis=-1)
+    bad = np.abs(sums - 1.0) > _ATOL if exact_one else sums > 1.0 + _ATOL
+    if np.any(bad):
+        where = np.argwhere(bad)[0]
+        raise ValueError(f"{what} row {tuple(int(i) for i in where)} sums to {sums[tuple(where)]!r}, not 1")
+
+
+def _stack_policies(mdp: TabularMDP, policies, observations) -> np.ndarray:
+    """One policy (S, A) or a batch (B, S, A) as a validated (B, S, A) array."""
+    if callable(policies):
+        return policy_table(mdp, policies, observations)[None]
+    arr = np.asarray(policies, dtype=float)
+    if arr.ndim == 2:
+        return policy_table(mdp, arr)[None]
+    if arr.ndim != 3 or arr.shape[1:] != (mdp.n_states, mdp.n_actions):
+        raise ValueError(f"a policy batch must have shape (B, {mdp.n_states}, {mdp.n_actions}), got {arr.shape}")
+    _check_rows(arr, "policy")
+    return arr
+
+
+# --------------------------------------------------------------------------- compressed dynamics
+
+
+@dataclass(frozen=True, eq=False)
+class _Successors:
+    """Distinct successors per state: succ[s, j] and R[s, a, j] = P(s -a-> succ[s, j]).
+
+    The (S, A, K) table can list one successor under several outcomes (the
+    slip model does); merging them gives the narrowest fixed-width form, and
+    P_pi[s, j] = sum_a pi(s, a) R[s, a, j] is then one small product.
+    """
+
+    succ: np.ndarray  # (S, J) int64, padded with s itself at zero probability
+    weight: np.ndarray  # (S, A, J) float64
+
+
+_SUCCESSORS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _successors(mdp: TabularMDP) -> _Successors:
+    cached = _SUCCESSORS.get(mdp)
+    if cached is not None:
+        return cached
+    n, a, k = mdp.next_states.shape
+    s_idx = np.broadcast_to(np.arange(n)[:, None, None], (n, a, k)).ravel()
+    a_idx = np.broadcast_to(np.arange(a)[None, :, None], (n, a, k)).ravel()
+    nxt, prob = mdp.next_states.ravel().astype(np.int64), mdp.probs.ravel()
+    keep = prob > 0
+    s_idx, a_idx, nxt, prob = s_idx[keep], a_idx[keep], nxt[keep], prob[keep]
+    pairs, inverse = np.unique(s_idx * n + nxt, return_inverse=True)
+    pair_state = pairs // n
+    first = np.searchsorted(pair_state, np.arange(n))  # every state has >= 1 successor
+    slot = np.arange(len(pairs)) - first[pair_state]
+    width = int(slot.max()) + 1
+    succ = np.repeat(np.arange(n, dtype=np.int64)[:, None], width, axis=1)
+    succ[pair_state, slot] = pairs % n
+    weight = np.zeros((n, a, width))
+    np.add.at(weight, (s_idx, a_idx, slot[inverse]), prob)
+    out = _Successors(succ, weight)
+    _SUCCESSORS[mdp] = out
+    return out
+
+
+def _chain(succ: _Successors, pi: np.ndarray) -> np.ndarray:
+    """P_pi[b, s, j]: the Markov chain induced by each policy of a (B, S, A) batch."""
+    return np.einsum("bsa,saj->bsj", pi, succ.weight, optimize=True)
+
+
+# --------------------------------------------------------------------------- finite-horizon reachability
+
+
+def _exit_values(succ: _Successors, chain: np.ndarray, group: np.ndarray, n_groups: int,
+                 lava: np.ndarray, horizon: int) -> np.ndarray:
+    """V[b, s, g] = P(the first exit-set state reached within `horizon` steps lies in group g | s).
+
+    `group[s]` is the exit group of state s, or -1 for a non-exit state; lava
+    states must already carry -1. Backward recursion (Section 3.2's
+    P^s(<>_{<=T} F)), written on the transient states Q = non-exit, non-lava:
+    V_0 = 0 and V_k = Q_pi V_{k-1} + b_pi, where b_pi[s, g] is the one-step
+    probability of entering group g; exit states then get their indicator.
+    The B chains are stacked into one block-diagonal CSR matrix, so each of
+    the `horizon` steps is one sparse product.
+    """
+    b_n, n, width = chain.shape
+    nxt = succ.succ
+    transient = (group < 0) & ~lava
+    to_transient = transient[nxt] & transient[:, None]  # (S, J)
+    q_data = chain * to_transient
+    rhs = np.zeros((b_n, n, n_groups))
+    nxt_group = group[nxt]
+    for g in range(n_groups):
+        rhs[..., g] = (chain * ((nxt_group == g) & transient[:, None])).sum(axis=-1)
+    values = np.zeros((b_n * n, n_groups))
+    if horizon > 0:
+        offsets = (np.arange(b_n, dtype=np.int64) * n)[:, None, None]
+        q = sp.csr_matrix(
+            (q_data.ravel(), (nxt[None] + offsets).ravel(), np.arange(0, b_n * n * width + 1, width)),
+            shape=(b_n * n, b_n * n),
+        )
+        flat_rhs = rhs.reshape(b_n * n, n_groups)
+        if n_groups == 1:
+            v, r = values[:, 0], flat_rhs[:, 0]
+            for _ in range(horizon):
+                v = q @ v + r
+            values[:, 0] = v
+        else:
+            for _ in range(horizon):
+                values = q @ values + flat_rhs
+    values = values.reshape(b_n, n, n_groups)
+    exits = np.flatnonzero(group >= 0)
+    values[:, exits, :] = 0.0
+    values[:, exits, group[exits]] = 1.0
+    return values
+
+
+def _state_indices(mdp: TabularMDP, states: Iterable[State], what: str) -> np.ndarray:
+    states = list(states)
+    if not states:
+        raise ValueError(f"the {what} set is empty")
+    unknown = [s for s in states if s not in mdp.index]
+    if unknown:
+        raise KeyError(f"{what} states not in the MDP: {unknown[:5]!r}")
+    return mdp.indices(states)
+
+
+@dataclass(frozen=True)
+class SubtaskResult:
+    """sigma_c(s) for every entry state s of a subtask, and the summaries Theorem 1 and ICRL use.
+
+    `values[i]` belongs to `entry[i]` (entry states in MDP index order);
+    `state_values` holds sigma_c(s) for every MDP state, entry or not.
+    """
+
+    entry: tuple[State, ...]
+    entry_index: np.ndarray
+    values: np.ndarray
+    state_values: np.ndarray
+    horizon: int
+
+    @property
+    def infimum(self) -> float:
+        """inf over I_c of sigma_c: the certified p_c of Section 5.1 (what Theorem 1 needs)."""
+        return float(self.values.min())
+
+    @property
+    def argmin(self) -> State:
+        """An entry state attaining the infimum (the first in index order)."""
+        return self.entry[int(np.argmin(self.values))]
+
+    @property
+    def mean(self) -> float:
+        """The mean over entry states: what uniform-entry rollouts estimate, not a bound."""
+        return float(self.values.mean())
+
+    def as_dict(self) -> dict[State, float]:
+        return {s: float(v) for s, v in zip(self.entry, self.values, strict=True)}
+
+
+def _subtask_result(mdp: TabularMDP, entry_idx: np.ndarray, state_values: np.ndarray, horizon: int) -> SubtaskResult:
+    return SubtaskResult(
+        entry=tuple(mdp.states[i] for i in entry_idx),
+        entry_index=entry_idx,
+        values=state_values[entry_idx].copy(),
+        state_values=state_values,
+        horizon=int(horizon),
+    )
+
+
+def _check_horizon(horizon) -> int:
+    if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 0:
+        raise ValueError(f"the horizon must be a non-negative integer, got {horizon!r}")
+    return int(horizon)
+
+
+def _exit_mask(mdp: TabularMDP, exit_states) -> np.ndarray:
+    mask = np.zeros(mdp.n_states, bool)
+    mask[_state_indices(mdp, exit_states, "exit")] = True
+    return mask & ~mdp.absorbing  # lava wins
+
+
+def subtask_success(mdp: TabularMDP, policy: PolicyLike, entry: Collection[State], exit: Collection[State],
+                    horizon: int, *, observations: np.ndarray | None = None) -> SubtaskResult:
+    """sigma_c(s) = P^s(<>_{<=T} F_c | pi) for every entry state, exactly (Section 3.2).
+
+    The exit set and lava are absorbing, success and failure respectively;
+    `policy` is an (S, A) table or a callable (see `policy_table`). Costs
+    `horizon` sparse matrix-vector products with about S x (distinct
+    successors) entries.
+    """
+    horizon = _check_horizon(horizon)
+    entry_idx = _state_indices(mdp, entry, "entry")
+    group = np.where(_exit_mask(mdp, exit), 0, -1)
+    pi = policy_table(mdp, policy, observations)[None]
+    succ = _successors(mdp)
+    values = _exit_values(succ, _chain(succ, pi), group, 1, mdp.absorbing, horizon)[0, :, 0]
+    return _subtask_result(mdp, entry_idx, values, horizon)
+
+
+def subsystem_success(mdp: TabularMDP, subsystem: Subsystem, policy: PolicyLike, *,
+                      observations: np.ndarray | None = None) -> SubtaskResult:
+    """`subtask_success` for a `vcrl.spec.Subsystem` (its I_c, F_c and T_c)."""
+    return subtask_success(mdp, policy, subsystem.entry, subsystem.exit, subsystem.horizon,
+                           observations=observations)
+
+
+def subtask_success_batch(mdp: TabularMDP, policies: np.ndarray, entry: Collection[State],
+                          exit: Collection[State], horizon: int) -> np.ndarray:
+    """sigma_c at the entry states (index order) for a batch of (B, S, A) policy tables: shape (B, |I_c|)."""
+    horizon = _check_horizon(horizon)
+    entry_idx = _state_indices(mdp, entry, "entry")
+    group = np.where(_exit_mask(mdp, exit), 0, -1)
+    pi = _stack_policies(mdp, policies, None)
+    succ = _successors(mdp)
+    return _exit_values(succ, _chain(succ, pi), group, 1, mdp.absorbing, horizon)[:, entry_idx, 0]
+
+
+def optimal_subtask_success(mdp: TabularMDP, entry: Collection[State], exit: Collection[State],
+                            horizon: int) -> SubtaskResult:
+    """sigma*_c(s) = max over all policies of P^s(<>_{<=T} F_c), by finite-horizon value iteration.
+
+    V_0 = 1_F and V_k(s) = max_a sum_s' P(s, a, s') V_{k-1}(s') off F and lava.
+    For a finite-horizon reachability objective a deterministic policy that
+    depends on (state, steps left) is optimal among all history-dependent
+    ones, so V_T is the best any policy can do; its infimum over I_c is a
+    hard cap on p_c (UBConst-style, eq. 17) that no amount of training beats.
+    """
+    horizon = _check_horizon(horizon)
+    entry_idx = _state_indices(mdp, entry, "entry")
+    exit_mask = _exit_mask(mdp, exit)
+    free = ~exit_mask & ~mdp.absorbing
+    value = exit_mask.astype(float)
+    for _ in range(horizon):
+        best = (mdp.probs * value[mdp.next_states]).sum(axis=2).max(axis=1)
+        value = np.where(free, best, value)
+    return _subtask_result(mdp, entry_idx, value, horizon)
+
+
+def optimal_subsystem_success(mdp: TabularMDP, subsystem: Subsystem) -> SubtaskResult:
+    """`optimal_subtask_success` for a `vcrl.spec.Subsystem`."""
+    return optimal_subtask_success(mdp, subsystem.entry, subsystem.exit, subsystem.horizon)
+
+
+def optimal_upper_bounds(mdp: TabularMDP, spec: Spec) -> dict[str, float]:
+    """inf_s sigma*_c(s) per subsystem name: hard caps for `Spec.with_estimates(upper_bounds=...)`."""
+    return {c.name: optimal_subsystem_success(mdp, c).infimum for c in spec.subsystems}
+
+
+# --------------------------------------------------------------------------- composition
+
+
+@dataclass(frozen=True, eq=False)
+class _Layout:
+    """Where composite runs can be: decision states and, per subsystem, how its exits are grouped.
+
+    Decision states are the initial state and every exit state of a class
+    other than goal and fail; for subsystem k, exit group g < len(decision
+    exits) is one decision state, then come the merged target exits (worth 1)
+    and the merged exits of the failure class (worth 0).
+    """
+
+    hlm: HLM
+    decisions: tuple[State, ...]  # decision states; decisions[0] is the initial state
+    decision_index: np.ndarray  # their MDP indices
+    decision_class: np.ndarray  # their HLM classes
+    groups: tuple[np.ndarray, ...]  # per subsystem: (S,) exit group or -1
+    group_target: tuple[np.ndarray, ...]  # per subsystem: (G,) decision position, -1 goal, -2 fail
+
+
+def _layout(mdp: TabularMDP, hlm: HLM) -> _Layout:
+    spec = hlm.spec
+    s0 = spec.task.initial_state
+    decisions = [s0] if s0 not in spec.task.target else []
+    for c in spec.subsystems:
+        for e in sorted(c.exit, key=lambda s: mdp.index.get(s, -1)):
+            h = hlm.class_of(e)
+            if h not in (hlm.goal, hlm.fail) and e not in decisions:
+                decisions.append(e)
+    decision_index = np.array([mdp.index[s] for s in decisions], dtype=np.int64) if decisions else np.zeros(0, np.int64)
+    pos = {s: i for i, s in enumerate(decisions)}
+    groups, targets = [], []
+    for c in spec.subsystems:
+        group = -np.ones(mdp.n_states, dtype=np.int64)
+        exit_mask = _exit_mask(mdp, c.exit)
+        target: list[int] = []
+        goal_g = fail_g = None
+        for e in sorted(c.exit, key=lambda s: mdp.index[s]):
+            i = mdp.index[e]
+            if not exit_mask[i]:
+                continue  # lava: not an exit
+            h = hlm.class_of(e)
+            if h == hlm.goal:
+                if goal_g is None:
+                    goal_g, _ = len(target), target.append(-1)
+                group[i] = goal_g
+            elif h == hlm.fail:
+                if fail_g is None:
+                    fail_g, _ = len(target), target.append(-2)
+                group[i] = fail_g
+            else:
+                group[i] = len(target)
+                target.append(pos[e])
+        groups.append(group)
+        targets.append(np.array(target, dtype=np.int64))
+    return _Layout(
+        hlm=hlm,
+        decisions=tuple(decisions),
+        decision_index=decision_index,
+        decision_class=np.array([hlm.class_of(s) for s in decisions], dtype=np.int64),
+        groups=tuple(groups),
+        group_target=tuple(targets),
+    )
+
+
+def _as_hlm(model: Spec | HLM) -> HLM:
+    return model if isinstance(model, HLM) else build_hlm(model)
+
+
+def _meta_probs(hlm: HLM, meta_policy) -> np.ndarray:
+    """Meta-policy probabilities as (B, n_hlm_states, n_subsystems), validated against availability."""
+    probs = np.asarray(meta_policy.probs if isinstance(meta_policy, MetaPolicy) else meta_policy, dtype=float)
+    if probs.ndim == 2:
+        probs = probs[None]
+    if probs.ndim != 3 or probs.shape[1:] != (hlm.n_states, hlm.n_subsystems):
+        raise ValueError(f"a meta-policy must have shape ({hlm.n_states}, {hlm.n_subsystems}), got {probs.shape[-2:]}")
+    allowed = np.zeros((hlm.n_states, hlm.n_subsystems), bool)
+    for s, acts in enumerate(hlm.actions):
+        allowed[s, list(acts)] = True
+    if np.any(probs[:, ~allowed] > 0):
+        b, s, k = np.argwhere(probs * ~allowed > 0)[0]
+        raise ValueError(f"the meta-policy runs subsystem '{hlm.names[k]}' in class {hlm.states[s].label}, "
+                         "where it is not available")
+    _check_rows(probs, "meta-policy", exact_one=False)
+    return np.clip(probs, 0.0, None)
+
+
+def _used(layout: _Layout, meta: np.ndarray) -> list[int]:
+    """Subsystems the meta-policy runs with positive probability at some decision state."""
+    if len(layout.decisions) == 0:
+        return []
+    return [int(k) for k in np.flatnonzero(meta[:, layout.decision_class, :].max(axis=(0, 1)) > 0)]
+
+
+def _policy_batches(mdp: TabularMDP, hlm: HLM, used: list[int], policies, observations) -> dict[int, np.ndarray]:
+    if isinstance(policies, Mapping):
+        lookup = dict(policies)
+    else:
+        seq = list(policies)
+        if len(seq) != hlm.n_subsystems:
+            raise ValueError(f"expected {hlm.n_subsystems} subsystem policies in spec order, got {len(seq)}")
+        lookup = dict(zip(hlm.names, seq, strict=True))
+    out = {}
+    for k in used:
+        name = hlm.names[k]
+        if name not in lookup:
+            raise KeyError(f"no policy for subsystem '{name}', which the meta-policy runs")
+        out[k] = _stack_policies(mdp, lookup[name], observations)
+    return out
+
+
+@dataclass(frozen=True)
+class CompositeResult:
+    """The composed system's exact success probability, with its per-decision-state parts.
+
+    `decision_values[i]` is P(reach F_targ | a decision is due at decisions[i]);
+    decisions[0] is the initial state, so `value == decision_values[0]` unless
+    the initial state is already a target state (value 1). `subtasks` holds
+    sigma_c for each subsystem the meta-policy runs.
+    """
+
+    value: float
+    decisions: tuple[State, ...]
+    decision_values: np.ndarray
+    subtasks: Mapping[str, SubtaskResult]
+
+
+def _solve_decisions(layout: _Layout, meta: np.ndarray, exits: Mapping[int, np.ndarray]) -> np.ndarray:
+    """Solve x = A x + r over decision states for each batch member, exactly.
+
+    x(d) = sum_c pi([d], c) sum_g E_c(d, g) y_g with y = x(e) for a decision
+    exit e, 1 for F_targ, 0 for the failure class (Section 3.3's semantics;
+    the HLM's c6/c7-style cycles make A non-nilpotent, hence a linear solve
+    rather than unrolling). States that cannot reach the target have value 0;
+    pinning them makes I - A non-singular on the rest, because from every
+    remaining state the target is reached with positive probability.
+    """
+    b_n = meta.shape[0]
+    n_d = len(layout.decisions)
+    a = np.zeros((b_n, n_d, n_d))
+    r = np.zeros((b_n, n_d))
+    for k, e_k in exits.items():
+        w = meta[:, layout.decision_class, k]  # (B, n_d)
+        rows = np.flatnonzero(w.max(axis=0) > 0)
+        tgt = layout.group_target[k]
+        for g, t in enumerate(tgt):
+            contrib = w[:, rows] * e_k[:, layout.decision_index[rows], g]
+            if t >= 0:
+                a[:, rows, t] += contrib
+            elif t == -1:
+                r[:, rows] += contrib
+    support = a > 0
+    live = r > 0
+    for _ in range(n_d):
+        grown = live | np.any(support & live[:, None, :], axis=2)
+        if np.array_equal(grown, live):
+            break
+        live = grown
+    mask = live[:, :, None] & live[:, None, :]
+    system = np.eye(n_d)[None] - a * mask
+    x = np.linalg.solve(system, (r * live)[..., None])[..., 0]
+    return np.clip(x, 0.0, 1.0)
+
+
+def _composite(mdp, model, meta_policy, policies, observations):
+    hlm = _as_hlm(model)
+    layout = _layout(mdp, hlm)
+    meta = _meta_probs(hlm, meta_policy)
+    used = _used(layout, meta)
+    batches = _policy_batches(mdp, hlm, used, policies, observations)
+    sizes = {len(meta)} | {len(p) for p in batches.values()}
+    b_n = max(sizes)
+    if len(sizes - {1}) > 1:
+        raise ValueError(f"batch sizes of the meta-policy and the policies disagree: {sorted(sizes)}")
+    if len(meta) == 1 and b_n > 1:
+        meta = np.broadcast_to(meta, (b_n, *meta.shape[1:]))
+    succ = _successors(mdp)
+    exits = {}
+    for k in used:
+        c = hlm.spec.subsystems[k]
+        pi = batches[k]
+        chain = _chain(succ, pi)
+        e_k = _exit_values(succ, chain, layout.groups[k], len(layout.group_target[k]), mdp.absorbing, c.horizon)
+        exits[k] = np.broadcast_to(e_k, (b_n, *e_k.shape[1:])) if len(e_k) == 1 else e_k
+    if len(layout.decisions) == 0:  # the initial state is a target state
+        return hlm, layout, used, exits, np.zeros((b_n, 0)), np.ones(b_n)
+    x = _solve_decisions(layout, meta, exits)
+    return hlm, layout, used, exits, x, x[:, 0]
+
+
+def composite_success(mdp: TabularMDP, model: Spec | HLM, meta_policy: MetaPolicy,
+                      policies: Mapping[str, PolicyLike] | Sequence[PolicyLike], *,
+                      observations: np.ndarray | None = None) -> float:
+    """P^{s_0}(<> F_targ | meta_policy, pi_c1..pi_cm) exactly (Section 3.3, Theorem 1's left side).
+
+    `model` is the spec or its HLM; `policies` maps subsystem names to
+    policies (or lists them in spec order); only subsystems the meta-policy
+    runs need one. Each used subsystem's exit distribution comes from one
+    finite-horizon DP, then a linear system over decision states resolves
+    HLM cycles exactly.
+    """
+    return verify_composite(mdp, model, meta_policy, policies, observations=observations).value
+
+
+def verify_composite(mdp: TabularMDP, model: Spec | HLM, meta_policy: MetaPolicy,
+                     policies: Mapping[str, PolicyLike] | Sequence[PolicyLike], *,
+                     observations: np.ndarray | None = None) -> CompositeResult:
+    """`composite_success` with its details: values at every decision state and each sigma_c."""
+    hlm, layout, used, exits, x, value = _composite(mdp, model, meta_policy, policies, observations)
+    subtasks = {}
+    for k in used:
+        c = hlm.spec.subsystems[k]
+        sigma = exits[k][0].sum(axis=1)
+        subtasks[c.name] = _subtask_result(mdp, _state_indices(mdp, c.entry, "entry"), sigma, c.horizon)
+    return CompositeResult(float(value[0]), layout.decisions, x[0], subtasks)
+
+
+def composite_success_batch(mdp: TabularMDP, model: Spec | HLM, meta_policy,
+                            policies: Mapping[str, np.ndarray] | Sequence[np.ndarray]) -> np.ndarray:
+    """Exact composite success for B systems at once: shape (B,).
+
+    `policies[name]` is a (B, S, A) batch (or one (S, A) table shared by all);
+    `meta_policy` is a MetaPolicy, or a (B, n_hlm_states, n_subsystems) array
+    of meta-policies, one per system.
+    """
+    return _composite(mdp, model, meta_policy, policies, None)[-1]
+
+
+# --------------------------------------------------------------------------- induced DTMC
+
+
+@dataclass(frozen=True, eq=False)
+class InducedDTMC:
+    """The composed system as an explicit Markov chain over (env state, active subsystem, steps left).
+
+    Node i is either a running subsystem (`subsystem[i] >= 0`, at MDP state
+    `env_state[i]` with `steps_left[i] >= 1` actions left), a decision due at
+    `env_state[i]` (`subsystem[i] == -1`), or one of the sinks `goal` and
+    `fail` (`subsystem[i] == -2`). `matrix` is row-stochastic; only nodes
+    reachable from `initial` are kept. The probability of eventually reaching
+    `goal` from `initial` equals `composite_success`.
+    """
+
+    matrix: sp.csr_matrix
+    initial: int
+    goal: int
+    fail: int
+    env_state: np.ndarray
+    subsystem: np.ndarray
+    steps_left: np.ndarray
+
+    @property
+    def n_states(self) -> int:
+        return self.matrix.shape[0]
+
+    def reach_probability(self) -> np.ndarray:
+        """P(<> goal) from every node, by one sparse linear solve (states that cannot reach goal get 0)."""
+        n = self.n_states
+        rev = self.matrix.T.tocsr()
+        live = np.zeros(n, bool)
+        live[breadth_first_order(rev, self.goal, directed=True, return_predecessors=False)] = True
+        out = np.zeros(n)
+        out[self.goal] = 1.0
+        unknown = np.flatnonzero(live & (np.arange(n) != self.goal))
+        if len(unknown):
+            sub = self.matrix[unknown][:, unknown]
+            rhs = np.asarray(self.matrix[unknown][:, [self.goal]].todense()).ravel()
+            out[unknown] = spsolve((sp.identity(len(unknown), format="csc") - sub).tocsc(), rhs)
+        return out
+
+
+def induced_dtmc(mdp: TabularMDP, model: Spec | HLM, meta_policy: MetaPolicy,
+                 policies: Mapping[str, PolicyLike] | Sequence[PolicyLike], *,
+                 observations: np.ndarray | None = None) -> InducedDTMC:
+    """Build the composed system's DTMC node by node (for model checkers such as Storm).
+
+    Independent of `composite_success`: it unrolls each subsystem run over
+    its steps left instead of using exit distributions, and keeps decisions
+    as explicit nodes, so solving it checks the DP-plus-linear-system route.
+    """
+    hlm = _as_hlm(model)
+    spec = hlm.spec
+    meta = _meta_probs(hlm, meta_policy)
+    if len(meta) != 1:
+        raise ValueError("induced_dtmc takes a single meta-policy")
+    meta = meta[0]
+    succ = _successors(mdp)
+    n = mdp.n_states
+    lava = mdp.absorbing
+    target_mask = np.zeros(n, bool)
+    target_mask[_state_indices(mdp, spec.task.target, "target")] = True
+    layout = _layout(mdp, hlm)
+    used = _used(layout, meta[None])
+    batches = _policy_batches(mdp, hlm, used, policies, observations)
+
+    goal, fail = 0, 1
+    env, sub, left = [-1, -1], [-2, -2], [0, 0]
+    edges: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = [
+        (np.array([goal, fail]), np.array([goal, fail]), np.ones(2))
+    ]
+    decision_node = -np.ones(n, dtype=np.int64)
+    for d in layout.decision_index:
+        decision_node[d] = len(env)
+        env.append(int(d))
+        sub.append(-1)
+        left.append(0)
+
+    def exit_node(k: int, states: np.ndarray) -> np.ndarray:
+        """The node entered when subsystem k completes at `states` (all in F_k)."""
+        h = np.array([hlm.class_of(mdp.states[s]) for s in states], dtype=np.int64)
+        return np.where(h == hlm.goal, goal, np.where(h == hlm.fail, fail, decision_node[states]))
+
+    # Running nodes (s, k, t): layer t holds the states seen with t actions left.
+    node_of: dict[int, np.ndarray] = {}
+    for k in used:
+        c = spec.subsystems[k]
+        exit_mask = _exit_mask(mdp, c.exit)
+        transient = ~exit_mask & ~lava
+        starts = layout.decision_index[meta[layout.decision_class, k] > 0]
+        layer = np.unique(starts[transient[starts]])
+        ids = -np.ones((c.horizon + 1, n), dtype=np.int64)
+        chain = _chain(succ, batches[k])[0]
+        for t in range(c.horizon, 0, -1):
+            ids[t, layer] = np.arange(len(env), len(env) + len(layer))
+            env += layer.tolist()
+            sub += [k] * len(layer)
+            left += [t] * len(layer)
+            nxt = succ.succ[layer]
+            layer = np.unique(nxt[(chain[layer] > 0) & transient[nxt]])
+        node_of[k] = ids
+        exit_states = np.flatnonzero(exit_mask)
+        exit_dst = -np.ones(n, dtype=np.int64)
+        exit_dst[exit_states] = exit_node(k, exit_states)
+        for t in range(c.horizon, 0, -1):
+            layer = np.flatnonzero(ids[t] >= 0)
+            nxt, p = succ.succ[layer].ravel(), chain[layer].ravel()
+            src = np.repeat(ids[t, layer], succ.succ.shape[1])
+            dst = np.full(len(nxt), fail, dtype=np.int64)  # lava, or out of time
+            dst[exit_mask[nxt]] = exit_dst[nxt[exit_mask[nxt]]]
+            if t > 1:
+                run = transient[nxt]
+                dst[run] = ids[t - 1, nxt[run]]
+            keep = p > 0
+            edges.append((src[keep], dst[keep], p[keep]))
+
+    # Decision nodes: run subsystem k with probability pi([d], k); the rest of the row fails.
+    for d, h in zip(layout.decision_index, layout.decision_class, strict=True):
+        src, dst, val = [], [], []
+        for k in hlm.actions[h]:
+            w = float(meta[h, k])
+            if w <= 0:
+                continue
+            c = spec.subsystems[k]
+            if lava[d]:
+                target = fail
+            elif _exit_mask(mdp, c.exit)[d]:
+                target = int(exit_node(k, np.array([d]))[0])  # done at step 0
+            else:
+                target = int(node_of[k][c.horizon, d])
+            src.append(decision_node[d])
+            dst.append(target)
+            val.append(w)
+        rest = 1.0 - sum(val)
+        if rest > 0:
+            src.append(decision_node[d])
+            dst.append(fail)
+            val.append(rest)
+        edges.append((np.array(src, dtype=np.int64), np.array(dst, dtype=np.int64), np.array(val)))
+    rows, cols, vals = (np.concatenate(part) for part in zip(*edges, strict=True))
+
+    size = len(env)
+    m = sp.coo_matrix((vals, (rows, cols)), shape=(size, size)).tocsr()  # sums duplicates
+    initial = goal if target_mask[mdp.index[spec.task.initial_state]] else int(decision_node[layout.decision_index[0]])
+    # Keep what the initial node reaches (plus both sinks), renumbered in order.
+    reach = np.zeros(size, bool)
+    reach[breadth_first_order(m, initial, directed=True, return_predecessors=False)] = True
+    reach[[goal, fail]] = True
+    keep = np.flatnonzero(reach)
+    renum = -np.ones(size, dtype=np.int64)
+    renum[keep] = np.arange(len(keep))
+    m = m[keep][:, keep].tocsr()
+    env_a, sub_a, left_a = (np.asarray(v, dtype=np.int64)[keep] for v in (env, sub, left))
+    return InducedDTMC(m, int(renum[initial]), int(renum[goal]), int(renum[fail]), env_a, sub_a, left_a)
+
