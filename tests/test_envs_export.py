@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -72,7 +73,9 @@ def test_prism_builds_with_stormpy_and_matches(tmp_path):
             (label,) = model.choice_labeling.get_labels_of_choice(start + action.id)
             a = ACTIONS.index(label)
             got += [(index[state.id], a, index[t.column], t.value) for t in action.transitions]
-    assert sorted(got) == mdp.transitions()
+    got, want = sorted(got), mdp.transitions()
+    assert [g[:3] for g in got] == [w[:3] for w in want]
+    assert max(abs(g[3] - w[3]) for g, w in zip(got, want, strict=True)) <= 1e-15
     labels = model.labeling
     for name, states in layout_labels(LAB).items():
         marked = {index[s] for s in labels.get_states(name)}
@@ -94,6 +97,16 @@ def test_prism_with_an_initial_state_builds_the_reachable_part(tmp_path):
             todo.append(j)
     assert model.nr_states == len(seen)
     assert len(model.initial_states) == 1
+
+
+def test_prism_probabilities_are_exact_fractions_when_faithful():
+    uniform = tabular_model(replace(LAB, convention="uniform", slip=0.3))
+    text = mdp_to_prism(uniform)
+    assert "[left] s=0 -> 1/10:(s'=1) + 4/5:(s'=3) + 1/10:(s'=60);" in text
+    i = uniform.index[(2, 7, 0)]  # lava
+    assert f"[forward] s={i} -> 1:(s'={i});" in text
+    odd = mdp_to_prism(tabular_model(replace(LAB, slip=0.123456789012)))
+    assert "0.876543210988:(s'=3)" in odd
 
 
 def test_prism_rejects_bad_names():

@@ -71,7 +71,8 @@ def test_switching_subsystem_or_layout_does_not_recompile():
     other = replace(LAB, rows=rows, convention="uniform", slip=0.3)
     f(key, je.make_params(other, "c4", horizon=7)).block_until_ready()
     assert len(traces) == 1
-    assert f._cache_size() == 1
+    if hasattr(f, "_cache_size"):  # a private JAX helper: the count of compiled versions
+        assert f._cache_size() == 1
 
 
 def test_jit_vmap_and_plain_calls_agree():
@@ -89,8 +90,7 @@ def test_jit_vmap_and_plain_calls_agree():
 
 @pytest.mark.parametrize("convention", ["paper", "uniform"])
 def test_slip_sampling_follows_the_slip_matrix(convention):
-    lay = replace(LAB, convention=convention, slip=0.3)
-    params = je.make_params(lay)
+    params = je.make_params(LAB, convention=convention, slip=0.3)
     p = slip_matrix(0.3, convention)
     n = 50_000
     keys = jax.random.split(jax.random.key(2), n)

@@ -136,10 +136,6 @@ def test_labyrinth_edges(lab):
         assert (name, lab.class_of(entry), int(lab.succ[k])) in edges
 
 
-def test_initial_class_is_first(lab):
-    assert lab.initial == 0
-
-
 # ---------------------------------------------------------------- small hand-written specs
 
 

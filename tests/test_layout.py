@@ -171,6 +171,7 @@ BAD = [
     (small(subsystems=[{"name": "a", "entry": [[1, 1, "e"]], "exit": "target"}]), r"must be \[x, y, d\] or a cell"),
     (small(subsystems=[{"name": "a", "entry": "start", "exit": "target", "horizn": 3}]), r"'a' has unknown fields: horizn"),
     (small(subsystems=["a"]), r"subsystem #0 must be a mapping"),
+    (small(subsystems=[{"name": None, "entry": "start", "exit": "target"}]), r"subsystem #0: 'name' must be a non-empty string"),
     (small(horizon=None), r"subsystem 'a' has no 'horizon'"),
     (small(horizon=0), r"'a' needs a positive integer horizon, got 0"),
     (small(subsystems=[{"name": "a", "entry": "start", "exit": "target"}, {"name": "a", "entry": "start", "exit": "target"}]), r"'a' is used twice"),

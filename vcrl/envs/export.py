@@ -6,14 +6,16 @@ JSON: {"states": [[x, y, d], ...], "actions": ["left", "right", "forward"],
 
 PRISM: one variable `s` over state indices, one command per (state, action)
 labelled with the action name, and labels for absorbing states and any given
-state sets.  By default every state is initial (an `init true endinit` block)
-so that model builders explore the whole state space.
+state sets.  Probabilities are exact fractions where that is faithful.  By
+default every state is initial (an `init true endinit` block) so that model
+builders explore the whole state space.
 """
 
 from __future__ import annotations
 
 import re
 from collections import defaultdict
+from fractions import Fraction
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -37,6 +39,21 @@ def mdp_to_json(mdp: TabularMDP) -> dict:
         "transitions": [[i, a, j, p] for i, a, j, p in mdp.transitions()],
         "absorbing": [int(i) for i in mdp.absorbing.nonzero()[0]],
     }
+
+
+def _row_text(row: list[tuple[int, float]]) -> str:
+    """PRISM successors of one (state, action); probabilities as exact fractions when that is faithful.
+
+    A probability is written as a fraction n/m when one lies within 1e-15 of it
+    and the row's fractions sum to exactly 1 (so exact-arithmetic model
+    checkers see a proper distribution); otherwise as the float itself.
+    """
+    fracs = [Fraction(p).limit_denominator(10**9) for _, p in row]
+    if sum(fracs) == 1 and all(abs(float(f) - p) <= 1e-15 for f, (_, p) in zip(fracs, row, strict=True)):
+        text = [str(f) for f in fracs]
+    else:
+        text = [repr(p) for _, p in row]
+    return " + ".join(f"{t}:(s'={j})" for t, (j, _) in zip(text, row, strict=True))
 
 
 def mdp_to_prism(
@@ -70,8 +87,7 @@ def mdp_to_prism(
         lines.append(f"  s : [0..{n - 1}] init {mdp.index[initial]};")
     for i in range(n):
         for a, name in enumerate(mdp.actions):
-            succ = " + ".join(f"{p!r}:(s'={j})" for j, p in rows[i, a])
-            lines.append(f"  [{name}] s={i} -> {succ};")
+            lines.append(f"  [{name}] s={i} -> {_row_text(rows[i, a])};")
     lines += ["endmodule", ""]
     if initial is None:
         lines += ["init true endinit", ""]

@@ -22,7 +22,7 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 from collections.abc import Mapping  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
+from dataclasses import dataclass, replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any, NamedTuple  # noqa: E402
 
@@ -102,13 +102,22 @@ def make_params(
     start_weights: Mapping[Any, float] | None = None,
     horizon: int | None = None,
     max_starts: int | None = None,
+    slip: float | None = None,
+    convention: str | None = None,
 ) -> EnvParams:
     """The arrays of one subsystem of a layout (`subsystem=None`: task mode).
 
-    `max_starts` pads the start states; by default it is the largest entry set
-    of the layout, so every subsystem of a layout gives params of one shape.
+    The arguments mean what they mean for `LabyrinthEnv`.  `max_starts` pads
+    the start states; by default it is the largest entry set of the layout, so
+    every subsystem of a layout gives params of one shape.
     """
     lay = load_layout(layout)
+    if slip is not None or convention is not None:
+        lay = replace(
+            lay,
+            slip=lay.slip if slip is None else float(slip),
+            convention=lay.convention if convention is None else convention,
+        )
     states, probs = start_distribution(lay, subsystem, start_weights)
     if subsystem is None:
         exit_set, h = lay.target, lay.task_horizon
@@ -167,16 +176,23 @@ def state_index(state: EnvState, params: EnvParams) -> jax.Array:
 
 def reset(key: jax.Array, params: EnvParams) -> tuple[EnvState, jax.Array]:
     """A start state drawn from the start distribution, with t = 0; returns (state, obs)."""
-    u = jax.random.uniform(key)
-    k = jnp.sum(u >= params.start_cdf[:-1])
-    s = params.start_states[k]
-    state = EnvState(s[0], s[1], s[2], jnp.zeros((), jnp.int32))
+    state = _start(jax.random.uniform(key), params)
     return state, observe(state)
+
+
+def _start(u: jax.Array, params: EnvParams) -> EnvState:
+    """The start state at uniform draw u (inverse CDF)."""
+    s = params.start_states[jnp.sum(u >= params.start_cdf[:-1])]
+    return EnvState(s[0], s[1], s[2], jnp.zeros((), jnp.int32))
 
 
 def sample_action(key: jax.Array, action: jax.Array, params: EnvParams) -> jax.Array:
     """The action that actually happens when `action` is chosen (the slip), int32."""
-    u = jax.random.uniform(key)
+    return _slipped(jax.random.uniform(key), action, params)
+
+
+def _slipped(u: jax.Array, action: jax.Array, params: EnvParams) -> jax.Array:
+    """The action that happens at uniform draw u (inverse CDF of row `action`)."""
     row = params.slip_cdf[action]
     return (u >= row[0]).astype(jnp.int32) + (u >= row[1]).astype(jnp.int32)
 
@@ -207,10 +223,12 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams) 
 
 
 def step_autoreset(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams) -> Step:
-    """`step`, then a fresh `reset` where the episode ended; reward and flags are the finished step's."""
-    k_step, k_reset = jax.random.split(key)
-    out = step(k_step, state, action, params)
-    fresh, _ = reset(k_reset, params)
+    """`step`, then a fresh `reset` where the episode ended; reward and flags are the finished step's.
+
+    One draw of two uniforms serves the slip and the start state.
+    """
+    u = jax.random.uniform(key, (2,))
+    out = step_executed(state, _slipped(u[0], action, params), params)
     done = out.terminated | out.truncated
-    nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, out.state)
+    nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), _start(u[1], params), out.state)
     return out._replace(state=nxt, obs=observe(nxt))

@@ -92,6 +92,9 @@ class Layout:
     source: str = field(default="", compare=False)
 
     def __post_init__(self):
+        for name, kind in (("rows", tuple), ("target", frozenset), ("subsystems", tuple)):
+            object.__setattr__(self, name, kind(getattr(self, name)))
+        object.__setattr__(self, "initial_state", tuple(self.initial_state))
         _check_rows(self.rows, self._where)
         if self.task_horizon is None:
             object.__setattr__(self, "task_horizon", 4 * self.width * self.height)
@@ -187,7 +190,7 @@ class Layout:
         return f"{self.source or self.name}: "
 
 
-# -- start distributions ----
+# -- start distributions ---------------------------------------------------------
 
 
 def start_distribution(
@@ -411,6 +414,8 @@ def layout_from_dict(data: Any, source: str = "") -> Layout:
         for key in ("name", "entry", "exit"):
             if key not in raw:
                 raise LayoutError(f"{where}subsystem '{sname}' has no '{key}' field")
+        if isinstance(raw["name"], bool) or not isinstance(raw["name"], str | int) or raw["name"] == "":
+            raise LayoutError(f"{where}subsystem #{k}: 'name' must be a non-empty string, got {raw['name']!r}")
         h = raw.get("horizon", default_h)
         if h is None:
             raise LayoutError(f"{where}subsystem '{sname}' has no 'horizon' (set it there or at the top level)")

@@ -57,7 +57,7 @@ def tabular_model(layout: Layout | str | Path) -> TabularMDP:
     """The layout's MDP over every non-wall (x, y, d), lava included and absorbing.
 
     Outcome k of (s, a) is "action k happened", with probability slip[a, k]; so
-    next_states[s, :, k] does not depend on a.
+    next_states[s, :, k] does not depend on a.  Lava rows are one self-loop.
     """
     layout = load_layout(layout)
     states = layout.states
@@ -67,4 +67,5 @@ def tabular_model(layout: Layout | str | Path) -> TabularMDP:
     next_states = np.broadcast_to(outcome[:, None, :], (n, 3, 3)).copy()
     probs = np.broadcast_to(slip_matrix(layout.slip, layout.convention), (n, 3, 3)).copy()
     absorbing = np.array([layout.cells[x, y] == LAVA for x, y, _ in states], dtype=bool)
+    probs[absorbing] = [1.0, 0.0, 0.0]  # a self-loop of probability exactly 1
     return TabularMDP(states=states, actions=ACTIONS, next_states=next_states, probs=probs, absorbing=absorbing)

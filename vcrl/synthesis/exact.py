@@ -214,7 +214,10 @@ class ExactSolver:
         if hlm.initial == hlm.goal:
             return done("optimal", lower.copy(), (), 0.0)
         capped = max_reach(hlm, upper, graph)
-        if capped.value < required - PROB_TOL:
+        # Feasibility in log space, with the same relative slack as allocate(), so that every
+        # route accepted here also gets an allocation (an absolute slack let a goal that no
+        # route reaches, or a cap 1e-13 short of a tiny target, through to a crash below).
+        if required > 0 and (capped.value <= 0 or math.log(capped.value) < log_target - PROB_TOL):
             return done("infeasible", reason=explain_infeasible(hlm, upper, required))
         if predicted.value >= required or log_target == -math.inf:
             return done("optimal", lower.copy(), [hlm.index[n] for n in predicted.path], 0.0)

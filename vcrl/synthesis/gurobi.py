@@ -47,7 +47,7 @@ class GurobiSolver:
             if self.time_limit is not None:
                 m.Params.TimeLimit = float(self.time_limit)
             p = m.addVars(hlm.n_subsystems, lb=prog.lower.tolist(), ub=prog.upper.tolist(), name="p")
-            x = m.addVars(len(prog.pairs), lb=0.0, name="x")
+            x = m.addVars(len(prog.pairs), lb=0.0, ub=1.0, name="x")  # x <= 1: see the SCIP backend
             for s, outs in prog.outflow.items():  # eq. (11)
                 inflow = gp.quicksum(x[j] * p[prog.pairs[j][1]] for j in prog.inflow.get(s, ()))
                 m.addConstr(gp.quicksum(x[j] for j in outs) == (1.0 if s == prog.initial else 0.0) + inflow)

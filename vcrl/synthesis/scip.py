@@ -33,7 +33,11 @@ class ScipSolver:
         if self.time_limit is not None:
             m.setParam("limits/time", float(self.time_limit))
         p = [m.addVar(f"p_{n}", lb=float(lo), ub=float(hi)) for n, lo, hi in zip(hlm.names, prog.lower, prog.upper, strict=True)]
-        x = [m.addVar(f"x_{s}_{hlm.names[k]}", lb=0.0) for s, k in prog.pairs]
+        # x <= 1 loses nothing (an optimal meta-policy follows a simple path, so it runs each
+        # (class, subsystem) pair at most once) and stops SCIP from exploiting its feasibility
+        # tolerance: with p_c = 1 on a self-loop an unbounded x(s, c) ~ 1e9 times a bound
+        # violation of 1e-9 created probability mass out of nothing.
+        x = [m.addVar(f"x_{s}_{hlm.names[k]}", lb=0.0, ub=1.0) for s, k in prog.pairs]
         for s, outs in prog.outflow.items():  # eq. (11)
             inflow = quicksum(x[j] * p[prog.pairs[j][1]] for j in prog.inflow.get(s, ()))
             m.addCons(quicksum(x[j] for j in outs) == (1.0 if s == prog.initial else 0.0) + inflow)

@@ -2,10 +2,11 @@
 
 from vcrl.verify.exact import (
     CompositeResult,
+    ComposedSystem,
     InducedDTMC,
     SubtaskResult,
+    compose,
     composite_success,
-    composite_success_batch,
     induced_dtmc,
     optimal_subsystem_success,
     optimal_subtask_success,
@@ -19,10 +20,11 @@ from vcrl.verify.exact import (
 
 __all__ = [
     "CompositeResult",
+    "ComposedSystem",
     "InducedDTMC",
     "SubtaskResult",
+    "compose",
     "composite_success",
-    "composite_success_batch",
     "induced_dtmc",
     "optimal_subsystem_success",
     "optimal_subtask_success",

@@ -34,7 +34,7 @@ from typing import Union
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order
-from scipy.sparse.linalg import spsolve
+from scipy.sparse.linalg import spsolve_triangular
 
 from vcrl.hlm.model import HLM, build_hlm
 from vcrl.hlm.planning import MetaPolicy
@@ -204,13 +204,14 @@ class SubtaskResult:
     """sigma_c(s) for every entry state s of a subtask, and the summaries Theorem 1 and ICRL use.
 
     `values[i]` belongs to `entry[i]` (entry states in MDP index order);
-    `state_values` holds sigma_c(s) for every MDP state, entry or not.
+    `state_values` holds sigma_c(s) for every MDP state, entry or not (None
+    where only the entry states were kept).
     """
 
     entry: tuple[State, ...]
     entry_index: np.ndarray
     values: np.ndarray
-    state_values: np.ndarray
+    state_values: np.ndarray | None
     horizon: int
 
     @property
@@ -416,21 +417,116 @@ def _used(layout: _Layout, meta: np.ndarray) -> list[int]:
     return [int(k) for k in np.flatnonzero(meta[:, layout.decision_class, :].max(axis=(0, 1)) > 0)]
 
 
-def _policy_batches(mdp: TabularMDP, hlm: HLM, used: list[int], policies, observations) -> dict[int, np.ndarray]:
+def _policy_lookup(hlm: HLM, policies) -> dict[str, object]:
     if isinstance(policies, Mapping):
-        lookup = dict(policies)
-    else:
-        seq = list(policies)
-        if len(seq) != hlm.n_subsystems:
-            raise ValueError(f"expected {hlm.n_subsystems} subsystem policies in spec order, got {len(seq)}")
-        lookup = dict(zip(hlm.names, seq, strict=True))
-    out = {}
-    for k in used:
+        unknown = set(policies) - set(hlm.names)
+        if unknown:
+            raise KeyError(f"policies given for unknown subsystems: {', '.join(sorted(map(str, unknown)))}")
+        return dict(policies)
+    seq = list(policies)
+    if len(seq) != hlm.n_subsystems:
+        raise ValueError(f"expected {hlm.n_subsystems} subsystem policies in spec order, got {len(seq)}")
+    return dict(zip(hlm.names, seq, strict=True))
+
+
+@dataclass(frozen=True, eq=False)
+class ComposedSystem:
+    """Subsystem policies compiled against a spec, for a batch of B systems at once.
+
+    For every compiled subsystem k, `entry_exits[k][b, i, g]` is the
+    probability that system b's policy, started at the i-th entry state
+    (MDP index order), first reaches F_k within T_k at exit group g (see
+    `_Layout`), and `decision_exits[k]` is the same from every decision
+    state. That is all any meta-policy needs (Section 3.3), so `success`
+    evaluates many meta-policies without redoing a DP.
+    """
+
+    hlm: HLM
+    layout: _Layout
+    batch_size: int
+    entry: Mapping[int, tuple[State, ...]]
+    entry_exits: Mapping[int, np.ndarray]
+    decision_exits: Mapping[int, np.ndarray]
+
+    @property
+    def compiled(self) -> tuple[str, ...]:
+        """Names of the subsystems that have policies, in spec order."""
+        return tuple(self.hlm.names[k] for k in sorted(self.entry_exits))
+
+    def sigma(self, name: str) -> np.ndarray:
+        """sigma_c at c's entry states: shape (B, |I_c|)."""
+        k = self.hlm.index[name]
+        if k not in self.entry_exits:
+            raise KeyError(f"subsystem '{name}' was not compiled (no policy given)")
+        return self.entry_exits[k].sum(axis=-1)
+
+    def infima(self) -> np.ndarray:
+        """inf_s sigma_c(s) per system and subsystem, shape (B, m); NaN for subsystems without a policy.
+
+        These are the p_c of Theorem 1 certified by the policies themselves.
+        """
+        out = np.full((self.batch_size, self.hlm.n_subsystems), np.nan)
+        for k in self.entry_exits:
+            out[:, k] = self.sigma(self.hlm.names[k]).min(axis=1)
+        return out
+
+    def decision_values(self, meta_policy) -> np.ndarray:
+        """P(reach F_targ | a decision is due at each decision state): shape (B, n_decisions)."""
+        meta = _meta_probs(self.hlm, meta_policy)
+        if len(meta) not in (1, self.batch_size):
+            raise ValueError(f"{len(meta)} meta-policies for a batch of {self.batch_size} systems")
+        meta = np.broadcast_to(meta, (self.batch_size, *meta.shape[1:]))
+        missing = [self.hlm.names[k] for k in _used(self.layout, meta) if k not in self.decision_exits]
+        if missing:
+            raise KeyError(f"no policy for subsystems the meta-policy runs: {', '.join(missing)}")
+        if len(self.layout.decisions) == 0:
+            return np.zeros((self.batch_size, 0))
+        return _solve_decisions(self.layout, meta, self.decision_exits)
+
+    def success(self, meta_policy) -> np.ndarray:
+        """Exact P^{s_0}(<> F_targ) of each system under `meta_policy` (one, or one per system): shape (B,)."""
+        if len(self.layout.decisions) == 0:  # the initial state is a target state
+            _meta_probs(self.hlm, meta_policy)
+            return np.ones(self.batch_size)
+        return self.decision_values(meta_policy)[:, 0]
+
+
+def compose(mdp: TabularMDP, model: Spec | HLM, policies, *, subsystems: Iterable[str] | None = None,
+            observations: np.ndarray | None = None) -> ComposedSystem:
+    """Compile subsystem policies into a `ComposedSystem` by one finite-horizon DP per subsystem.
+
+    `policies` maps names to policies (or lists them in spec order); each is
+    an (S, A) table, a callable (see `policy_table`), or a (B, S, A) batch.
+    Batches must share B; single policies are shared by all B systems.
+    `subsystems` restricts compilation to those names (default: all given).
+    """
+    hlm = _as_hlm(model)
+    layout = _layout(mdp, hlm)
+    lookup = _policy_lookup(hlm, policies)
+    names = list(lookup) if subsystems is None else list(subsystems)
+    ks = sorted(hlm.index[n] for n in names)
+    batches = {}
+    for k in ks:
         name = hlm.names[k]
         if name not in lookup:
-            raise KeyError(f"no policy for subsystem '{name}', which the meta-policy runs")
-        out[k] = _stack_policies(mdp, lookup[name], observations)
-    return out
+            raise KeyError(f"no policy for subsystem '{name}'")
+        batches[k] = _stack_policies(mdp, lookup[name], observations)
+    sizes = {len(p) for p in batches.values()} - {1}
+    if len(sizes) > 1:
+        raise ValueError(f"policy batches have different sizes: {sorted(sizes)}")
+    b_n = sizes.pop() if sizes else 1
+    succ = _successors(mdp)
+    entry, entry_exits, decision_exits = {}, {}, {}
+    for k in ks:
+        c = hlm.spec.subsystems[k]
+        entry_idx = _state_indices(mdp, c.entry, "entry")
+        values = _exit_values(succ, _chain(succ, batches[k]), layout.groups[k], len(layout.group_target[k]),
+                              mdp.absorbing, c.horizon)
+        values = np.broadcast_to(values, (b_n, *values.shape[1:]))
+        entry[k] = tuple(mdp.states[i] for i in entry_idx)
+        entry_exits[k] = values[:, entry_idx].copy()
+        decision_exits[k] = values[:, layout.decision_index].copy()
+    return ComposedSystem(hlm, layout, b_n, entry, entry_exits, decision_exits)
 
 
 @dataclass(frozen=True)
@@ -454,10 +550,10 @@ def _solve_decisions(layout: _Layout, meta: np.ndarray, exits: Mapping[int, np.n
 
     x(d) = sum_c pi([d], c) sum_g E_c(d, g) y_g with y = x(e) for a decision
     exit e, 1 for F_targ, 0 for the failure class (Section 3.3's semantics;
-    the HLM's c6/c7-style cycles make A non-nilpotent, hence a linear solve
-    rather than unrolling). States that cannot reach the target have value 0;
-    pinning them makes I - A non-singular on the rest, because from every
-    remaining state the target is reached with positive probability.
+    HLM cycles such as c6/c7 make A non-nilpotent, hence a linear solve
+    rather than unrolling). Decision states that cannot reach the target
+    have value 0; pinning them makes I - A non-singular on the rest, since
+    from each remaining state the target is reached with positive probability.
     """
     b_n = meta.shape[0]
     n_d = len(layout.decisions)
@@ -466,9 +562,10 @@ def _solve_decisions(layout: _Layout, meta: np.ndarray, exits: Mapping[int, np.n
     for k, e_k in exits.items():
         w = meta[:, layout.decision_class, k]  # (B, n_d)
         rows = np.flatnonzero(w.max(axis=0) > 0)
-        tgt = layout.group_target[k]
-        for g, t in enumerate(tgt):
-            contrib = w[:, rows] * e_k[:, layout.decision_index[rows], g]
+        if not len(rows):
+            continue
+        for g, t in enumerate(layout.group_target[k]):
+            contrib = w[:, rows] * e_k[:, rows, g]
             if t >= 0:
                 a[:, rows, t] += contrib
             elif t == -1:
@@ -480,74 +577,56 @@ def _solve_decisions(layout: _Layout, meta: np.ndarray, exits: Mapping[int, np.n
         if np.array_equal(grown, live):
             break
         live = grown
-    mask = live[:, :, None] & live[:, None, :]
-    system = np.eye(n_d)[None] - a * mask
+    system = np.eye(n_d)[None] - a * (live[:, :, None] & live[:, None, :])
     x = np.linalg.solve(system, (r * live)[..., None])[..., 0]
     return np.clip(x, 0.0, 1.0)
 
 
-def _composite(mdp, model, meta_policy, policies, observations):
+def _system_for(mdp, model, meta_policy, policies, observations) -> tuple[ComposedSystem, np.ndarray]:
     hlm = _as_hlm(model)
-    layout = _layout(mdp, hlm)
     meta = _meta_probs(hlm, meta_policy)
-    used = _used(layout, meta)
-    batches = _policy_batches(mdp, hlm, used, policies, observations)
-    sizes = {len(meta)} | {len(p) for p in batches.values()}
-    b_n = max(sizes)
-    if len(sizes - {1}) > 1:
-        raise ValueError(f"batch sizes of the meta-policy and the policies disagree: {sorted(sizes)}")
-    if len(meta) == 1 and b_n > 1:
-        meta = np.broadcast_to(meta, (b_n, *meta.shape[1:]))
-    succ = _successors(mdp)
-    exits = {}
-    for k in used:
-        c = hlm.spec.subsystems[k]
-        pi = batches[k]
-        chain = _chain(succ, pi)
-        e_k = _exit_values(succ, chain, layout.groups[k], len(layout.group_target[k]), mdp.absorbing, c.horizon)
-        exits[k] = np.broadcast_to(e_k, (b_n, *e_k.shape[1:])) if len(e_k) == 1 else e_k
-    if len(layout.decisions) == 0:  # the initial state is a target state
-        return hlm, layout, used, exits, np.zeros((b_n, 0)), np.ones(b_n)
-    x = _solve_decisions(layout, meta, exits)
-    return hlm, layout, used, exits, x, x[:, 0]
+    used = _used(_layout(mdp, hlm), meta)
+    lookup = _policy_lookup(hlm, policies)
+    missing = [hlm.names[k] for k in used if hlm.names[k] not in lookup]
+    if missing:
+        raise KeyError(f"no policy for subsystems the meta-policy runs: {', '.join(missing)}")
+    system = compose(mdp, hlm, lookup, subsystems=[hlm.names[k] for k in used], observations=observations)
+    return system, meta
 
 
 def composite_success(mdp: TabularMDP, model: Spec | HLM, meta_policy: MetaPolicy,
                       policies: Mapping[str, PolicyLike] | Sequence[PolicyLike], *,
                       observations: np.ndarray | None = None) -> float:
-    """P^{s_0}(<> F_targ | meta_policy, pi_c1..pi_cm) exactly (Section 3.3, Theorem 1's left side).
+    """P^{s_0}(<> F_targ | meta_policy, pi_c1..pi_cm) exactly (Section 3.3; Theorem 1's left side).
 
     `model` is the spec or its HLM; `policies` maps subsystem names to
     policies (or lists them in spec order); only subsystems the meta-policy
-    runs need one. Each used subsystem's exit distribution comes from one
-    finite-horizon DP, then a linear system over decision states resolves
-    HLM cycles exactly.
+    runs need one. Each of those gets one finite-horizon DP for its exit
+    distribution, then a linear system over decision states resolves HLM
+    cycles exactly.
     """
-    return verify_composite(mdp, model, meta_policy, policies, observations=observations).value
+    system, meta = _system_for(mdp, model, meta_policy, policies, observations)
+    if system.batch_size != 1:
+        raise ValueError("composite_success takes single policies; use compose(...).success for batches")
+    return float(system.success(meta)[0])
 
 
 def verify_composite(mdp: TabularMDP, model: Spec | HLM, meta_policy: MetaPolicy,
                      policies: Mapping[str, PolicyLike] | Sequence[PolicyLike], *,
                      observations: np.ndarray | None = None) -> CompositeResult:
-    """`composite_success` with its details: values at every decision state and each sigma_c."""
-    hlm, layout, used, exits, x, value = _composite(mdp, model, meta_policy, policies, observations)
+    """`composite_success` with its details: values at every decision state and sigma_c of each subsystem run."""
+    system, meta = _system_for(mdp, model, meta_policy, policies, observations)
+    if system.batch_size != 1:
+        raise ValueError("verify_composite takes single policies; use compose(...).success for batches")
+    x = system.decision_values(meta)[0]
+    value = 1.0 if len(system.layout.decisions) == 0 else float(x[0])
     subtasks = {}
-    for k in used:
-        c = hlm.spec.subsystems[k]
-        sigma = exits[k][0].sum(axis=1)
-        subtasks[c.name] = _subtask_result(mdp, _state_indices(mdp, c.entry, "entry"), sigma, c.horizon)
-    return CompositeResult(float(value[0]), layout.decisions, x[0], subtasks)
-
-
-def composite_success_batch(mdp: TabularMDP, model: Spec | HLM, meta_policy,
-                            policies: Mapping[str, np.ndarray] | Sequence[np.ndarray]) -> np.ndarray:
-    """Exact composite success for B systems at once: shape (B,).
-
-    `policies[name]` is a (B, S, A) batch (or one (S, A) table shared by all);
-    `meta_policy` is a MetaPolicy, or a (B, n_hlm_states, n_subsystems) array
-    of meta-policies, one per system.
-    """
-    return _composite(mdp, model, meta_policy, policies, None)[-1]
+    for k in sorted(system.entry_exits):
+        c = system.hlm.spec.subsystems[k]
+        idx = _state_indices(mdp, c.entry, "entry")
+        sigma = system.entry_exits[k][0].sum(axis=-1)
+        subtasks[c.name] = SubtaskResult(system.entry[k], idx, sigma, None, c.horizon)
+    return CompositeResult(value, system.layout.decisions, x, subtasks)
 
 
 # --------------------------------------------------------------------------- induced DTMC
@@ -578,18 +657,40 @@ class InducedDTMC:
         return self.matrix.shape[0]
 
     def reach_probability(self) -> np.ndarray:
-        """P(<> goal) from every node, by one sparse linear solve (states that cannot reach goal get 0)."""
+        """P(<> goal) from every node, by sparse direct elimination (nodes that cannot reach goal get 0).
+
+        Decision nodes cut every cycle (a running node only moves to a node
+        with one step fewer left, numbered later), so with R the running and
+        D the decision nodes that can reach goal, I - Q_RR is unit upper
+        triangular: one triangular solve gives x_R in terms of x_D, and a
+        small dense Schur system over D gives x_D.
+        """
         n = self.n_states
-        rev = self.matrix.T.tocsr()
         live = np.zeros(n, bool)
-        live[breadth_first_order(rev, self.goal, directed=True, return_predecessors=False)] = True
+        live[breadth_first_order(self.matrix.T.tocsr(), self.goal, directed=True, return_predecessors=False)] = True
         out = np.zeros(n)
         out[self.goal] = 1.0
-        unknown = np.flatnonzero(live & (np.arange(n) != self.goal))
-        if len(unknown):
-            sub = self.matrix[unknown][:, unknown]
-            rhs = np.asarray(self.matrix[unknown][:, [self.goal]].todense()).ravel()
-            out[unknown] = spsolve((sp.identity(len(unknown), format="csc") - sub).tocsc(), rhs)
+        running = np.flatnonzero(live & (self.subsystem >= 0))
+        deciding = np.flatnonzero(live & (self.subsystem == -1))
+        m = self.matrix
+        b_r = np.asarray(m[running][:, [self.goal]].todense()).ravel()
+        b_d = np.asarray(m[deciding][:, [self.goal]].todense()).ravel()
+        q_rr, q_rd = m[running][:, running].tocsr(), m[running][:, deciding]
+        q_dr, q_dd = m[deciding][:, running], m[deciding][:, deciding].toarray()
+        coo = q_rr.tocoo()
+        if np.any(coo.row >= coo.col):
+            raise ValueError("running nodes must only lead to later-numbered running nodes")
+        if len(running):
+            rhs = np.column_stack([q_rd.toarray(), b_r])
+            z = spsolve_triangular((sp.identity(len(running), format="csr") - q_rr).tocsr(), rhs,
+                                   lower=False, unit_diagonal=True)
+            z = np.asarray(z).reshape(len(running), len(deciding) + 1)
+        else:
+            z = np.zeros((0, len(deciding) + 1))
+        schur = np.eye(len(deciding)) - q_dd - q_dr @ z[:, :-1]
+        x_d = np.linalg.solve(schur, b_d + q_dr @ z[:, -1]) if len(deciding) else np.zeros(0)
+        out[deciding] = x_d
+        out[running] = z[:, :-1] @ x_d + z[:, -1]
         return out
 
 
@@ -615,7 +716,11 @@ def induced_dtmc(mdp: TabularMDP, model: Spec | HLM, meta_policy: MetaPolicy,
     target_mask[_state_indices(mdp, spec.task.target, "target")] = True
     layout = _layout(mdp, hlm)
     used = _used(layout, meta[None])
-    batches = _policy_batches(mdp, hlm, used, policies, observations)
+    lookup = _policy_lookup(hlm, policies)
+    missing = [hlm.names[k] for k in used if hlm.names[k] not in lookup]
+    if missing:
+        raise KeyError(f"no policy for subsystems the meta-policy runs: {', '.join(missing)}")
+    batches = {k: policy_table(mdp, lookup[hlm.names[k]], observations)[None] for k in used}
 
     goal, fail = 0, 1
     env, sub, left = [-1, -1], [-2, -2], [0, 0]

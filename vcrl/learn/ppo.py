@@ -1,0 +1,314 @@
+"""PPO in JAX: rollout and update jitted end to end, many environments in `vmap`.
+
+One algorithm in one place, in the manner of CleanRL and PureJaxRL, with the
+defaults of the paper's appendix (gamma 0.99, GAE lambda 0.95, clip 0.2,
+entropy 0, value coefficient 0.5, learning rate 2.5e-4, minibatch 64, 10
+epochs) and Stable-Baselines3's conventions where the paper is silent
+(orthogonal initialisation, Adam eps 1e-5, gradient norm 0.5, advantages
+normalised per minibatch, value loss = MSE, time-outs bootstrapped with the
+value of the final observation).
+
+The environment is a `FunctionalEnv` handed in by the caller, so this module
+imports no environment code; its parameters (layout, entry and exit sets,
+horizon) are array data, so one compiled update serves every subsystem.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+from collections.abc import Callable  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from functools import lru_cache  # noqa: E402
+from typing import Any, NamedTuple  # noqa: E402
+
+import flax.linen as nn  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+
+
+class FunctionalEnv(NamedTuple):
+    """A pure environment: `reset(key, params) -> (state, obs)`, `step(key, state, action, params) -> out`
+    with out.state, out.reward, out.terminated, out.truncated; `features(state, params)` is the
+    network input.  `n_actions` > 0 for a discrete action space, else `action_dim` for a continuous one."""
+
+    reset: Callable
+    step: Callable
+    features: Callable
+    n_actions: int = 0
+    action_dim: int = 0
+    action_low: float = -1.0
+    action_high: float = 1.0
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters (defaults: the paper's appendix; 8 x 64 = 512 steps per rollout, as the authors' code)."""
+
+    n_envs: int = 8
+    n_steps: int = 64  # per environment per rollout
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    learning_rate: float = 2.5e-4
+    minibatch_size: int = 64
+    n_epochs: int = 10
+    max_grad_norm: float = 0.5
+    adam_eps: float = 1e-5
+    hidden: tuple[int, ...] = (64, 64)
+    normalize_advantage: bool = True
+    network: str = "mlp"  # "mlp" or "cnn" (Nature-DQN torso for image features)
+
+    def __post_init__(self):
+        if self.rollout_size % self.minibatch_size:
+            raise ValueError(
+                f"n_envs * n_steps = {self.rollout_size} must be a multiple of minibatch_size = {self.minibatch_size}"
+            )
+        for name in ("n_envs", "n_steps", "minibatch_size", "n_epochs"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive")
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+
+    @property
+    def rollout_size(self) -> int:
+        return self.n_envs * self.n_steps
+
+
+def _dense(n: int, gain: float) -> nn.Dense:
+    return nn.Dense(n, kernel_init=nn.initializers.orthogonal(gain), bias_init=nn.initializers.zeros)
+
+
+class NatureCNN(nn.Module):
+    """The Nature-DQN torso (32x8x8/4, 64x4x4/2, 64x3x3/1, dense 512), as in the paper's Section 6.2."""
+
+    @nn.compact
+    def __call__(self, x):
+        x = x.astype(jnp.float32) / 255.0
+        for feat, k, s in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
+            x = nn.relu(nn.Conv(feat, (k, k), (s, s), padding="VALID", kernel_init=nn.initializers.orthogonal(math.sqrt(2)))(x))
+        x = x.reshape(x.shape[:-3] + (-1,))
+        return nn.relu(_dense(512, math.sqrt(2))(x))
+
+
+class ActorCritic(nn.Module):
+    """Separate tanh MLPs for policy and value (SB3's MlpPolicy), or a shared CNN torso with linear heads.
+
+    Returns (logits or Gaussian mean, value); a continuous policy has a
+    state-independent log standard deviation parameter.
+    """
+
+    n_out: int
+    hidden: tuple[int, ...]
+    continuous: bool = False
+    network: str = "mlp"
+
+    @nn.compact
+    def __call__(self, x):
+        if self.network == "cnn":
+            pi = vf = NatureCNN()(x)
+        else:
+            pi = vf = x.astype(jnp.float32)
+            for h in self.hidden:
+                pi = nn.tanh(_dense(h, math.sqrt(2))(pi))
+            for h in self.hidden:
+                vf = nn.tanh(_dense(h, math.sqrt(2))(vf))
+        out = _dense(self.n_out, 0.01)(pi)
+        value = _dense(1, 1.0)(vf)[..., 0]
+        if self.continuous:
+            log_std = self.param("log_std", nn.initializers.zeros, (self.n_out,))
+            return (out, jnp.broadcast_to(log_std, out.shape)), value
+        return out, value
+
+
+def log_prob(dist, action, continuous: bool):
+    if continuous:
+        mean, log_std = dist
+        z = (action - mean) / jnp.exp(log_std)
+        return jnp.sum(-0.5 * z**2 - log_std - 0.5 * jnp.log(2 * jnp.pi), axis=-1)
+    return jnp.take_along_axis(jax.nn.log_softmax(dist), action[..., None], axis=-1)[..., 0]
+
+
+def entropy(dist, continuous: bool):
+    if continuous:
+        _, log_std = dist
+        return jnp.sum(log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e), axis=-1)
+    logp = jax.nn.log_softmax(dist)
+    return -jnp.sum(jnp.exp(logp) * logp, axis=-1)
+
+
+def sample(key, dist, continuous: bool):
+    if continuous:
+        mean, log_std = dist
+        return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    return jax.random.categorical(key, dist)
+
+
+class PPOState(NamedTuple):
+    """Everything needed to continue training exactly where it stopped."""
+
+    params: Any
+    opt_state: Any
+    env_state: Any
+    features: jax.Array
+    key: jax.Array
+    steps: jax.Array  # environment steps trained so far (int)
+
+
+@dataclass(frozen=True)
+class PPO:
+    """The trainer for one environment family: `init` a policy, then `train` it for more steps."""
+
+    env: FunctionalEnv
+    config: PPOConfig = field(default_factory=PPOConfig)
+
+    @property
+    def continuous(self) -> bool:
+        return self.env.n_actions == 0
+
+    @property
+    def network(self) -> ActorCritic:
+        c = self.config
+        n_out = self.env.action_dim if self.continuous else self.env.n_actions
+        return ActorCritic(n_out, c.hidden, self.continuous, c.network)
+
+    def optimizer(self) -> optax.GradientTransformation:
+        c = self.config
+        return optax.chain(optax.clip_by_global_norm(c.max_grad_norm), optax.adam(c.learning_rate, eps=c.adam_eps))
+
+    def init(self, env_params, seed: int) -> PPOState:
+        """A fresh policy and fresh environments, from `seed`."""
+        return _init_fn(self)(env_params, jax.random.PRNGKey(seed))
+
+    def train(self, state: PPOState, env_params, n_steps: int, callback: Callable | None = None) -> PPOState:
+        """Continue training for at least `n_steps` environment steps (whole rollouts)."""
+        update = _update_fn(self)
+        n_updates = max(1, math.ceil(n_steps / self.config.rollout_size))
+        for i in range(n_updates):
+            state, metrics = update(state, env_params)
+            if callback is not None:
+                callback(i + 1, n_updates, state, metrics)
+        return state
+
+    def action_probs(self, params, features: jax.Array) -> np.ndarray:
+        """pi(a | x) for a batch of features (discrete actions), in float64 with rows summing to 1."""
+        p = np.asarray(_probs_fn(self)(params, features), dtype=np.float64)
+        return p / p.sum(axis=-1, keepdims=True)
+
+
+@lru_cache(maxsize=None)
+def _init_fn(algo: PPO):
+    env, c, net = algo.env, algo.config, algo.network
+
+    @jax.jit
+    def init(env_params, key):
+        k_net, k_env, key = jax.random.split(key, 3)
+        env_state, _ = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, c.n_envs), env_params)
+        feats = jax.vmap(env.features, in_axes=(0, None))(env_state, env_params)
+        params = net.init(k_net, feats[:1])
+        opt_state = algo.optimizer().init(params)
+        return PPOState(params, opt_state, env_state, feats, key, jnp.zeros((), jnp.int32))
+
+    return init
+
+
+@lru_cache(maxsize=None)
+def _probs_fn(algo: PPO):
+    net = algo.network
+    return jax.jit(lambda params, x: jax.nn.softmax(net.apply(params, x)[0]))
+
+
+@lru_cache(maxsize=None)
+def _update_fn(algo: PPO):
+    """One PPO iteration (rollout of n_envs x n_steps, GAE, n_epochs of minibatch updates), jitted."""
+    env, c, net, cont = algo.env, algo.config, algo.network, algo.continuous
+    tx = algo.optimizer()
+    v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+    v_reset = jax.vmap(env.reset, in_axes=(0, None))
+    v_feat = jax.vmap(env.features, in_axes=(0, None))
+
+    def rollout_step(carry, _):
+        params, env_state, feats, key, env_params = carry
+        key, k_act, k_step, k_reset = jax.random.split(key, 4)
+        dist, value = net.apply(params, feats)
+        action = sample(k_act, dist, cont)
+        logp = log_prob(dist, action, cont)
+        env_action = jnp.clip(action, env.action_low, env.action_high) if cont else action
+        out = v_step(jax.random.split(k_step, c.n_envs), env_state, env_action, env_params)
+        done = out.terminated | out.truncated
+        # Time-outs are not failures of the value function: bootstrap from the final state (as SB3).
+        _, final_value = net.apply(params, v_feat(out.state, env_params))
+        reward = out.reward + c.gamma * final_value * out.truncated
+        fresh, _ = v_reset(jax.random.split(k_reset, c.n_envs), env_params)
+        nxt = jax.tree.map(lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b), fresh, out.state)
+        transition = (feats, action, logp, value, reward, done, out.reward)
+        return (params, nxt, v_feat(nxt, env_params), key, env_params), transition
+
+    def gae(values, rewards, dones, last_value):
+        def back(carry, x):
+            adv_next, v_next = carry
+            v, r, d = x
+            nonterminal = 1.0 - d.astype(jnp.float32)
+            delta = r + c.gamma * v_next * nonterminal - v
+            adv = delta + c.gamma * c.gae_lambda * nonterminal * adv_next
+            return (adv, v), adv
+
+        _, adv = jax.lax.scan(back, (jnp.zeros_like(last_value), last_value), (values, rewards, dones), reverse=True)
+        return adv, adv + values
+
+    def loss_fn(params, batch):
+        feats, action, logp_old, adv, ret = batch
+        dist, value = net.apply(params, feats)
+        logp = log_prob(dist, action, cont)
+        if c.normalize_advantage:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        ratio = jnp.exp(logp - logp_old)
+        pg = jnp.maximum(-adv * ratio, -adv * jnp.clip(ratio, 1 - c.clip, 1 + c.clip)).mean()
+        v_loss = jnp.mean((ret - value) ** 2)
+        ent = entropy(dist, cont).mean()
+        return pg + c.vf_coef * v_loss - c.ent_coef * ent, (pg, v_loss, ent)
+
+    @jax.jit
+    def update(state: PPOState, env_params):
+        carry = (state.params, state.env_state, state.features, state.key, env_params)
+        (params, env_state, feats, key, _), traj = jax.lax.scan(rollout_step, carry, None, c.n_steps)
+        t_feats, t_action, t_logp, t_value, t_reward, t_done, t_raw = traj
+        _, last_value = net.apply(params, feats)
+        adv, ret = gae(t_value, t_reward, t_done, last_value)
+        flat = jax.tree.map(lambda x: x.reshape((c.rollout_size,) + x.shape[2:]), (t_feats, t_action, t_logp, adv, ret))
+        n_mb = c.rollout_size // c.minibatch_size
+
+        def epoch(carry, _):
+            params, opt_state, key = carry
+            key, k_perm = jax.random.split(key)
+            perm = jax.random.permutation(k_perm, c.rollout_size)
+            mbs = jax.tree.map(lambda x: x[perm].reshape((n_mb, c.minibatch_size) + x.shape[1:]), flat)
+
+            def minibatch(carry, mb):
+                params, opt_state = carry
+                (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
+                updates, opt_state = tx.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), (loss, *aux)
+
+            (params, opt_state), stats = jax.lax.scan(minibatch, (params, opt_state), mbs)
+            return (params, opt_state, key), stats
+
+        (params, opt_state, key), stats = jax.lax.scan(epoch, (params, state.opt_state, key), None, c.n_epochs)
+        metrics = {
+            "loss": stats[0].mean(),
+            "policy_loss": stats[1].mean(),
+            "value_loss": stats[2].mean(),
+            "entropy": stats[3].mean(),
+            "episodes": t_done.sum(),
+            "successes": t_raw.sum(),
+        }
+        new = PPOState(params, opt_state, env_state, feats, key, state.steps + c.rollout_size)
+        return new, metrics
+
+    return update
