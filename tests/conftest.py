@@ -203,6 +203,8 @@ def brute_decomposition(hlm) -> tuple[str, float | None]:
     """Status and optimal objective of the decomposition, by enumerating simple routes."""
     lower, upper = hlm.lower, hlm.upper
     required = 1.0 - hlm.spec.task.delta
+    if required <= 0:
+        return "optimal", 0.0  # nothing is required: p = estimates will do
     costs = []
     for ks in simple_routes(hlm):
         ks = list(ks)

@@ -531,7 +531,7 @@ def test_simple_routes_oracle_covers_exact_path(d):
     """The exact path is one of the oracle's simple routes."""
     h = build_hlm(spec_from_dict(d))
     res = decompose(h)
-    if res.status == "optimal" and res.path:
+    if res.status == "optimal" and res.path and h.spec.task.delta < 1:
         routes = {tuple(h.names[k] for k in ks) for ks in simple_routes(h)}
         assert res.path in routes
 
@@ -539,16 +539,15 @@ def test_simple_routes_oracle_covers_exact_path(d):
 # ---------------------------------------------------------------- gurobi (optional)
 
 
-@pytest.mark.parametrize("seed", range(30))
-def test_gurobi_matches_exact(seed):
+def test_gurobi_matches_exact():
     pytest.importorskip("gurobipy")
-    rng = np.random.default_rng(seed)
-    h = build_hlm(random_spec(int(rng.integers(3, 9)), seed=20_000 + seed))
-    e, g = decompose(h, "exact"), decompose(h, "gurobi")
-    assert e.status == g.status
-    check_result(h, g, tol=1e-6)
-    if e.status == "optimal":
-        assert g.objective == pytest.approx(e.objective, abs=1e-5)
+    for seed in range(30):
+        h = build_hlm(_random_case(20_000 + seed))
+        e, g = decompose(h, "exact"), decompose(h, "gurobi")
+        assert e.status == g.status, seed
+        check_result(h, g, tol=1e-6)
+        if e.status == "optimal":
+            assert g.objective == pytest.approx(e.objective, abs=1e-5), seed
 
 
 def test_gurobi_labyrinth(labyrinth):

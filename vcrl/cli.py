@@ -23,7 +23,7 @@ class UsageError(Exception):
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, exit 2, like every other bad input
-        raise UsageError(f"{self.prog}: {message}")
+        raise UsageError(f"{message} (see '{self.prog} --help')")
 
 
 def write_atomic(path: str | Path, text: str) -> None:
@@ -87,6 +87,8 @@ def cmd_plan(args) -> int:
     from vcrl.synthesis import decompose
     from vcrl.synthesis.gurobi import available as gurobi_available
 
+    if args.prism is not None and not args.prism.strip():
+        raise UsageError("--prism needs a file name")
     if args.solver == "gurobi" and not gurobi_available():
         raise UsageError("the gurobi solver needs gurobipy, which is not installed (pip install 'vcrl[gurobi]')")
     spec = load_spec(args.spec, delta=args.delta)

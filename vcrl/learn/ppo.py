@@ -296,7 +296,7 @@ def _update_fn(algo: PPO):
                 updates, opt_state = tx.update(grads, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), (loss, *aux)
 
-            (params, opt_state), stats = jax.lax.scan(minibatch, (params, opt_state), mbs)
+            (params, opt_state), stats = jax.lax.scan(minibatch, (params, opt_state), mbs, unroll=min(n_mb, 8))
             return (params, opt_state, key), stats
 
         (params, opt_state, key), stats = jax.lax.scan(epoch, (params, state.opt_state, key), None, c.n_epochs)

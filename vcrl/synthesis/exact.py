@@ -220,7 +220,9 @@ class ExactSolver:
         if required > 0 and (capped.value <= 0 or math.log(capped.value) < log_target - PROB_TOL):
             return done("infeasible", reason=explain_infeasible(hlm, upper, required))
         if predicted.value >= required or log_target == -math.inf:
-            return done("optimal", lower.copy(), [hlm.index[n] for n in predicted.path], 0.0)
+            # delta = 1 asks nothing; still report a route that reaches the goal where one exists
+            route = predicted if predicted.value > 0 or capped.value == 0 else capped
+            return done("optimal", lower.copy(), [hlm.index[n] for n in route.path], 0.0)
 
         best: list = [math.inf, None, None]  # objective, path (subsystem indices), allocation
         seen: set[tuple[int, ...]] = set()

@@ -160,12 +160,10 @@ def _exit_values(succ: _Successors, chain: np.ndarray, group: np.ndarray, n_grou
     b_n, n, width = chain.shape
     nxt = succ.succ
     transient = (group < 0) & ~lava
-    to_transient = transient[nxt] & transient[:, None]  # (S, J)
-    q_data = chain * to_transient
-    rhs = np.zeros((b_n, n, n_groups))
-    nxt_group = group[nxt]
-    for g in range(n_groups):
-        rhs[..., g] = (chain * ((nxt_group == g) & transient[:, None])).sum(axis=-1)
+    nxt_group = np.where(transient[:, None], group[nxt], -1)  # (S, J): group entered, from transient rows
+    rhs = np.stack([np.einsum("bsj,sj->bs", chain, (nxt_group == g).astype(float)) for g in range(n_groups)],
+                   axis=-1)
+    q_data = chain * (transient[nxt] & transient[:, None])
     values = np.zeros((b_n * n, n_groups))
     if horizon > 0:
         offsets = (np.arange(b_n, dtype=np.int64) * n)[:, None, None]
@@ -182,11 +180,24 @@ def _exit_values(succ: _Successors, chain: np.ndarray, group: np.ndarray, n_grou
         else:
             for _ in range(horizon):
                 values = q @ values + flat_rhs
-    values = values.reshape(b_n, n, n_groups)
+    values = np.clip(values.reshape(b_n, n, n_groups), 0.0, 1.0)  # rounding can leave 1 + 1e-16
     exits = np.flatnonzero(group >= 0)
     values[:, exits, :] = 0.0
     values[:, exits, group[exits]] = 1.0
     return values
+
+
+_CHUNK = 128  # policies per block-diagonal matrix: large enough to amortise, small enough for the cache
+
+
+def _exit_rows(succ: _Successors, pi: np.ndarray, group: np.ndarray, n_groups: int, lava: np.ndarray,
+               horizon: int, rows: np.ndarray) -> np.ndarray:
+    """`_exit_values` for a (B, S, A) policy batch, in chunks, keeping only the given state rows."""
+    out = np.empty((len(pi), len(rows), n_groups))
+    for i in range(0, len(pi), _CHUNK):
+        chain = _chain(succ, pi[i:i + _CHUNK])
+        out[i:i + _CHUNK] = _exit_values(succ, chain, group, n_groups, lava, horizon)[:, rows]
+    return out
 
 
 def _state_indices(mdp: TabularMDP, states: Iterable[State], what: str) -> np.ndarray:
@@ -287,8 +298,7 @@ def subtask_success_batch(mdp: TabularMDP, policies: np.ndarray, entry: Collecti
     entry_idx = _state_indices(mdp, entry, "entry")
     group = np.where(_exit_mask(mdp, exit), 0, -1)
     pi = _stack_policies(mdp, policies, None)
-    succ = _successors(mdp)
-    return _exit_values(succ, _chain(succ, pi), group, 1, mdp.absorbing, horizon)[:, entry_idx, 0]
+    return _exit_rows(_successors(mdp), pi, group, 1, mdp.absorbing, horizon, entry_idx)[..., 0]
 
 
 def optimal_subtask_success(mdp: TabularMDP, entry: Collection[State], exit: Collection[State],
@@ -394,7 +404,18 @@ def _as_hlm(model: Spec | HLM) -> HLM:
 
 def _meta_probs(hlm: HLM, meta_policy) -> np.ndarray:
     """Meta-policy probabilities as (B, n_hlm_states, n_subsystems), validated against availability."""
-    probs = np.asarray(meta_policy.probs if isinstance(meta_policy, MetaPolicy) else meta_policy, dtype=float)
+    if isinstance(meta_policy, MetaPolicy):
+        rows = meta_policy.rows
+        if len(rows) != hlm.n_states:
+            raise ValueError(f"the meta-policy has {len(rows)} rows for an HLM with {hlm.n_states} states")
+        probs = np.zeros((hlm.n_states, hlm.n_subsystems))
+        for s, row in enumerate(rows):
+            for k, v in row.items():
+                if not 0 <= int(k) < hlm.n_subsystems:
+                    raise ValueError(f"the meta-policy names subsystem index {k}, out of range")
+                probs[s, int(k)] = v
+    else:
+        probs = np.asarray(meta_policy, dtype=float)
     if probs.ndim == 2:
         probs = probs[None]
     if probs.ndim != 3 or probs.shape[1:] != (hlm.n_states, hlm.n_subsystems):
@@ -458,7 +479,7 @@ class ComposedSystem:
         k = self.hlm.index[name]
         if k not in self.entry_exits:
             raise KeyError(f"subsystem '{name}' was not compiled (no policy given)")
-        return self.entry_exits[k].sum(axis=-1)
+        return np.minimum(self.entry_exits[k].sum(axis=-1), 1.0)
 
     def infima(self) -> np.ndarray:
         """inf_s sigma_c(s) per system and subsystem, shape (B, m); NaN for subsystems without a policy.
@@ -520,12 +541,13 @@ def compose(mdp: TabularMDP, model: Spec | HLM, policies, *, subsystems: Iterabl
     for k in ks:
         c = hlm.spec.subsystems[k]
         entry_idx = _state_indices(mdp, c.entry, "entry")
-        values = _exit_values(succ, _chain(succ, batches[k]), layout.groups[k], len(layout.group_target[k]),
-                              mdp.absorbing, c.horizon)
+        rows = np.concatenate([entry_idx, layout.decision_index])
+        values = _exit_rows(succ, batches[k], layout.groups[k], len(layout.group_target[k]), mdp.absorbing,
+                            c.horizon, rows)
         values = np.broadcast_to(values, (b_n, *values.shape[1:]))
         entry[k] = tuple(mdp.states[i] for i in entry_idx)
-        entry_exits[k] = values[:, entry_idx].copy()
-        decision_exits[k] = values[:, layout.decision_index].copy()
+        entry_exits[k] = np.ascontiguousarray(values[:, :len(entry_idx)])
+        decision_exits[k] = np.ascontiguousarray(values[:, len(entry_idx):])
     return ComposedSystem(hlm, layout, b_n, entry, entry_exits, decision_exits)
 
 
@@ -624,7 +646,7 @@ def verify_composite(mdp: TabularMDP, model: Spec | HLM, meta_policy: MetaPolicy
     for k in sorted(system.entry_exits):
         c = system.hlm.spec.subsystems[k]
         idx = _state_indices(mdp, c.entry, "entry")
-        sigma = system.entry_exits[k][0].sum(axis=-1)
+        sigma = np.minimum(system.entry_exits[k][0].sum(axis=-1), 1.0)
         subtasks[c.name] = SubtaskResult(system.entry[k], idx, sigma, None, c.horizon)
     return CompositeResult(value, system.layout.decisions, x, subtasks)
 
