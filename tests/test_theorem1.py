@@ -2,9 +2,9 @@
 
 For random subsystem policies, p_c = inf_{s in I_c} sigma_c(s) computed exactly;
 the HLM value with those parameters (Section 4.1) must lower-bound the exact
-composite success (Theorem 1, Appendix A) under the HLM-optimal meta-policy and
-under random stationary meta-policies. Any violation (beyond 1e-12 of rounding)
-fails.
+composite success (Theorem 1, Section 4.2; proof in the appendix) under the
+HLM-optimal meta-policy and under random stationary meta-policies. Any
+violation (beyond 1e-12 of rounding) fails.
 
 Two specs:
 - the built-in labyrinth: every entry set is a single state and every exit set a

@@ -451,6 +451,24 @@ def test_composite_validation():
     assert composite_success(mdp, spec, meta, listed) == composite_success(mdp, hlm, meta, policies)
 
 
+def test_exit_set_on_lava_never_succeeds():
+    """A subsystem whose whole exit set is lava fails (lava wins), and so does every route through it."""
+    mdp, _, _, _, policies = cycle_system(0.9, 0.8, 0.7, 0.3)
+    spec = validate(Spec(Task(0, frozenset({2})), (
+        Subsystem("cAL", frozenset({0}), frozenset({3}), 2),
+        Subsystem("cAG", frozenset({0}), frozenset({2}), 1),
+    )))
+    hlm = build_hlm(spec)
+    pols = {"cAL": policies["cAB"], "cAG": policies["cAG"]}
+    system = compose(mdp, spec, pols)
+    assert system.infima()[0, 0] == 0.0
+    meta = np.zeros((hlm.n_states, 2))
+    meta[hlm.initial] = [0.5, 0.5]
+    assert system.success(meta)[0] == pytest.approx(0.5 * 0.7)
+    dtmc = induced_dtmc(mdp, spec, MetaPolicy(meta), pols)
+    assert dtmc.reach_probability()[dtmc.initial] == pytest.approx(0.5 * 0.7)
+
+
 def test_initial_state_in_target():
     mdp, _, _, _, policies = cycle_system(0.9, 0.8, 0.7, 0.3)
     spec = validate(Spec(Task(2, frozenset({2})), (

@@ -131,6 +131,92 @@ def cmd_plan(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- run
+
+
+def _progress_printer(console):
+    """Turn loop events into one stderr line per iteration (the progress display)."""
+
+    def on_event(ev: dict) -> None:
+        if ev["event"] == "train":
+            console.print(
+                f"[dim]iteration {ev['iteration']}: training {ev['subsystem']} for {ev['steps']} steps "
+                f"(requirement {ev['requirement']:.4f})[/]"
+            )
+        elif ev["event"] == "iteration":
+            r = ev["record"]
+            sps = r.get("train_steps_per_s") or 0.0
+            sub = r["subsystems"][r["trained"]]
+            console.print(
+                f"iteration {r['iteration']:>3}  {r['trained']:<5} exact {sub['exact'] if sub['exact'] is not None else float('nan'):.4f}"
+                f"  steps {r['total_steps']:>9,}  {sps:>8,.0f} steps/s  route {'-'.join(r['route']) or '-'}"
+                f"  guaranteed {r['guaranteed_success']:.4f}  predicted {r['predicted_success']:.4f}"
+                f"  empirical {r['empirical_success']['mean']:.3f}"
+            )
+
+    return on_event
+
+
+def _print_summary(console, out: dict, rundir) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"ICRL: {out['status']} after {out['iterations']} iterations, {out['total_steps']:,} training steps")
+    for col in ("subsystem", "requirement", "certified", "estimate", "optimal", "ratio", "steps", "capped"):
+        table.add_column(col, justify="left" if col == "subsystem" else "right")
+    route = set(out["path"])
+    fmt = lambda x: "-" if x is None else f"{x:.4f}"  # noqa: E731
+    for name, s in out["subsystems"].items():
+        table.add_row(
+            ("* " if name in route else "  ") + name,
+            fmt(s["requirement"]),
+            fmt(s["lower_bound"]),
+            fmt(s["estimate"]),
+            fmt(s["optimal"]),
+            fmt(s["optimality_ratio"]),
+            f"{s['steps']:,}",
+            "yes" if s["capped"] else "",
+        )
+    console.print(table)
+    emp = out["empirical_success"] or {}
+    console.print(f"route: {' -> '.join(out['path']) or '(none)'}   status: {out['status']} ({out['reason']})")
+    console.print(
+        f"guaranteed success {out['guaranteed_success']:.4f}  (required {1 - out['delta']:.4f}; Theorem 1 lower bound)\n"
+        f"predicted success  {out['predicted_success']:.4f}  (the paper's point estimate)\n"
+        f"exact success      {fmt(out['exact_success'])}\n"
+        f"empirical success  {fmt(emp.get('mean'))}  [{fmt(emp.get('lower'))}, {fmt(emp.get('upper'))}] from {emp.get('rollouts', 0)} rollouts\n"
+        f"wall time {out['wall_time_s']:.1f} s"
+    )
+    console.print(f"artifacts: {rundir.path}/ (summary.json, iterations.jsonl, config.yaml, policies/, report.html)")
+
+
+def cmd_run(args) -> int:
+    from rich.console import Console
+
+    from vcrl import experiment
+
+    console = Console(stderr=True)
+    if args.resume:
+        if args.layout is not None:
+            raise UsageError("give either a layout or --resume DIR, not both")
+        summary, rundir = experiment.resume(Path(args.resume), _progress_printer(console))
+    else:
+        if args.layout is None:
+            raise UsageError("a layout is needed (e.g. 'labyrinth'), or --resume DIR")
+        config = experiment.resolve(args.layout, experiment.load_config(args.config), args.seed, args.delta, args.trainer)
+        out = Path(args.out) if args.out else experiment.default_out(config)
+        console.print(f"vcrl run: {config['layout']['name']}, seed {config['loop']['seed']}, trainer {config['trainer']}, output {out}")
+        summary, rundir = experiment.run(config, out, _progress_printer(console))
+    if not args.no_report:
+        from vcrl.report import write_report
+
+        write_report(rundir.path)
+    if args.json:
+        print_json(summary)
+    else:
+        _print_summary(Console(), summary, rundir)
+    return 0
+
+
 # ---------------------------------------------------------------- entry point
 
 
@@ -146,16 +232,37 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     plan.add_argument("--prism", metavar="FILE", help="write the HLM as a PRISM model")
     plan.set_defaults(func=cmd_plan)
+
+    run = sub.add_parser("run", help="run ICRL (Algorithm 1) on a labyrinth layout")
+    run.add_argument("layout", nargs="?", help="a layout file, or a built-in layout (labyrinth)")
+    run.add_argument("--seed", type=int, help="random seed (default 0)")
+    run.add_argument("--out", help="run directory (default runs/<layout>-seed<N>-<time>)")
+    run.add_argument("--delta", type=float, help="allowed failure probability (default: the layout's)")
+    run.add_argument("--config", help="YAML file with trainer, ppo and loop parameters")
+    run.add_argument("--trainer", choices=["ppo", "optimal"], help="ppo (default) or the value-iteration oracle")
+    run.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last complete iteration")
+    run.add_argument("--json", action="store_true", help="print summary.json on stdout")
+    run.add_argument("--no-report", action="store_true", help="do not write report.html")
+    run.set_defaults(func=cmd_run)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     from vcrl.spec import SpecError
 
+    errors: tuple[type[BaseException], ...] = (UsageError, SpecError)
+    try:
+        from vcrl.experiment import ConfigError
+        from vcrl.learn.io import PolicyFileError
+        from vcrl.rundir import RunDirError
+
+        errors += (ConfigError, RunDirError, PolicyFileError)
+    except ImportError:  # the learning extras are missing: plan still works
+        pass
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)
-    except (UsageError, SpecError) as exc:
+    except errors as exc:
         print(f"vcrl: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -35,11 +35,14 @@ import optax  # noqa: E402
 class FunctionalEnv(NamedTuple):
     """A pure environment: `reset(key, params) -> (state, obs)`, `step(key, state, action, params) -> out`
     with out.state, out.reward, out.terminated, out.truncated; `features(state, params)` is the
-    network input.  `n_actions` > 0 for a discrete action space, else `action_dim` for a continuous one."""
+    network input; `start(row, params)` builds the state that starts at a given start-state row
+    (used to estimate success state by state).  `n_actions` > 0 for a discrete action space,
+    else `action_dim` for a continuous one."""
 
     reset: Callable
     step: Callable
     features: Callable
+    start: Callable | None = None
     n_actions: int = 0
     action_dim: int = 0
     action_low: float = -1.0

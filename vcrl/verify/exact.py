@@ -158,6 +158,8 @@ def _exit_values(succ: _Successors, chain: np.ndarray, group: np.ndarray, n_grou
     the `horizon` steps is one sparse product.
     """
     b_n, n, width = chain.shape
+    if n_groups == 0:  # every exit state is lava: nothing can succeed
+        return np.zeros((b_n, n, 0))
     nxt = succ.succ
     transient = (group < 0) & ~lava
     nxt_group = np.where(transient[:, None], group[nxt], -1)  # (S, J): group entered, from transient rows
@@ -309,17 +311,23 @@ def optimal_subtask_success(mdp: TabularMDP, entry: Collection[State], exit: Col
     For a finite-horizon reachability objective a deterministic policy that
     depends on (state, steps left) is optimal among all history-dependent
     ones, so V_T is the best any policy can do; its infimum over I_c is a
-    hard cap on p_c (UBConst-style, eq. 17) that no amount of training beats.
+    hard cap on p_c, like the refinement's UBConst (Section 5.2), that no training can beat.
     """
     horizon = _check_horizon(horizon)
     entry_idx = _state_indices(mdp, entry, "entry")
     exit_mask = _exit_mask(mdp, exit)
     free = ~exit_mask & ~mdp.absorbing
+    succ = _successors(mdp)
+    n, a, width = succ.weight.shape
+    step = sp.csr_matrix(  # rows (s, a), columns s': P(s, a, s')
+        (succ.weight.ravel(), np.repeat(succ.succ, a, axis=0).ravel(), np.arange(0, n * a * width + 1, width)),
+        shape=(n * a, n),
+    )
     value = exit_mask.astype(float)
     for _ in range(horizon):
-        best = (mdp.probs * value[mdp.next_states]).sum(axis=2).max(axis=1)
+        best = (step @ value).reshape(n, a).max(axis=1)
         value = np.where(free, best, value)
-    return _subtask_result(mdp, entry_idx, value, horizon)
+    return _subtask_result(mdp, entry_idx, np.clip(value, 0.0, 1.0), horizon)
 
 
 def optimal_subsystem_success(mdp: TabularMDP, subsystem: Subsystem) -> SubtaskResult:
@@ -355,10 +363,16 @@ class _Layout:
 
 def _layout(mdp: TabularMDP, hlm: HLM) -> _Layout:
     spec = hlm.spec
+    named = {spec.task.initial_state} | set(spec.task.target)
+    for c in spec.subsystems:
+        named |= c.entry | c.exit
+    unknown = [s for s in named if s not in mdp.index]
+    if unknown:
+        raise KeyError(f"the spec names states that are not in the MDP: {sorted(map(repr, unknown))[:5]}")
     s0 = spec.task.initial_state
     decisions = [s0] if s0 not in spec.task.target else []
     for c in spec.subsystems:
-        for e in sorted(c.exit, key=lambda s: mdp.index.get(s, -1)):
+        for e in sorted(c.exit, key=mdp.index.__getitem__):
             h = hlm.class_of(e)
             if h not in (hlm.goal, hlm.fail) and e not in decisions:
                 decisions.append(e)
@@ -368,24 +382,18 @@ def _layout(mdp: TabularMDP, hlm: HLM) -> _Layout:
     for c in spec.subsystems:
         group = -np.ones(mdp.n_states, dtype=np.int64)
         exit_mask = _exit_mask(mdp, c.exit)
-        target: list[int] = []
-        goal_g = fail_g = None
-        for e in sorted(c.exit, key=lambda s: mdp.index[s]):
+        target: list[int] = []  # per group: decision position, -1 (goal) or -2 (fail)
+        for e in sorted(c.exit, key=mdp.index.__getitem__):
             i = mdp.index[e]
             if not exit_mask[i]:
                 continue  # lava: not an exit
             h = hlm.class_of(e)
-            if h == hlm.goal:
-                if goal_g is None:
-                    goal_g, _ = len(target), target.append(-1)
-                group[i] = goal_g
-            elif h == hlm.fail:
-                if fail_g is None:
-                    fail_g, _ = len(target), target.append(-2)
-                group[i] = fail_g
+            where = -1 if h == hlm.goal else -2 if h == hlm.fail else pos[e]
+            if where < 0 and where in target:  # goal exits share one group, and so do fail exits
+                group[i] = target.index(where)
             else:
                 group[i] = len(target)
-                target.append(pos[e])
+                target.append(where)
         groups.append(group)
         targets.append(np.array(target, dtype=np.int64))
     return _Layout(

@@ -1,0 +1,139 @@
+"""Wiring an ICRL run: configuration files, backend, run directory, resume, summary.
+
+A thin shell between the CLI and the core: it reads and validates the user's
+configuration, records the fully resolved configuration (seed, versions, the
+layout itself) in the run directory, and rebuilds the same run from it.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from dataclasses import asdict
+from importlib import metadata
+from pathlib import Path
+
+import yaml
+
+from vcrl import __version__
+from vcrl.icrl import ICRL, ICRLConfig, LoopState, summary
+from vcrl.rundir import RunDir, RunDirError
+
+
+class ConfigError(ValueError):
+    """A configuration file or value is invalid."""
+
+
+CONFIG_SECTIONS = {"trainer", "ppo", "loop"}
+
+
+def load_config(path: str | Path | None) -> dict:
+    """A user configuration: {trainer: ppo|optimal, ppo: {PPOConfig fields}, loop: {ICRLConfig fields}}."""
+    if path is None:
+        return {}
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ConfigError(f"cannot read config file {path}: {type(exc).__name__}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the config must be a mapping with sections {', '.join(sorted(CONFIG_SECTIONS))}")
+    unknown = set(data) - CONFIG_SECTIONS
+    if unknown:
+        raise ConfigError(f"{path}: unknown config sections: {', '.join(sorted(map(str, unknown)))}")
+    for sec in ("ppo", "loop"):
+        if sec in data and not isinstance(data[sec], dict):
+            raise ConfigError(f"{path}: '{sec}' must be a mapping")
+    return data
+
+
+def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trainer: str | None = None) -> dict:
+    """The fully resolved configuration, validated by building every part once."""
+    from vcrl.envs.layout import load_layout, resolve_layout_path
+    from vcrl.learn.ppo import PPOConfig
+
+    lay = load_layout(layout)
+    loop = dict(user.get("loop", {}))
+    if seed is not None:
+        loop["seed"] = seed
+    if delta is not None:
+        loop["delta"] = delta
+    try:
+        icrl = ICRLConfig.from_dict(loop)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"invalid loop parameter: {exc}") from None
+    try:
+        ppo = PPOConfig(**user.get("ppo", {}))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"invalid ppo parameter: {exc}") from None
+    trainer = trainer or user.get("trainer", "ppo")
+    if trainer not in ("ppo", "optimal"):
+        raise ConfigError(f"unknown trainer '{trainer}': choose ppo or optimal")
+    versions = {}
+    for pkg in ("numpy", "scipy", "jax", "jaxlib", "flax", "optax", "minigrid", "gymnasium", "pyscipopt"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = None
+    return {
+        "vcrl_version": __version__,
+        "python": platform.python_version(),
+        "versions": versions,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "layout": {"name": lay.name, "source": lay.source, "text": resolve_layout_path(layout).read_text()},
+        "trainer": trainer,
+        "ppo": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(ppo).items()},
+        "loop": asdict(icrl),
+    }
+
+
+def build(config: dict):
+    """Backend and loop configuration from a resolved configuration."""
+    from vcrl.envs.backend import LabyrinthBackend
+    from vcrl.envs.layout import layout_from_dict
+
+    lay = layout_from_dict(yaml.safe_load(config["layout"]["text"]), source=config["layout"]["source"])
+    ppo = dict(config["ppo"])
+    ppo["hidden"] = tuple(ppo["hidden"])
+    backend = LabyrinthBackend(lay, trainer=config["trainer"], ppo=ppo)
+    return backend, ICRLConfig(**config["loop"])
+
+
+def default_out(config: dict) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{config['layout']['name']}-seed{config['loop']['seed']}-{stamp}"
+
+
+def run(config: dict, out: Path, on_event=None) -> tuple[dict, RunDir]:
+    """Start a new run in `out`."""
+    rundir = RunDir.create(out, config)
+    backend, icrl_cfg = build(config)
+    loop = ICRL(backend, icrl_cfg, rundir, on_event)
+    state = loop.run()
+    return finish(loop, state, rundir), rundir
+
+
+def resume(out: Path, on_event=None) -> tuple[dict, RunDir]:
+    """Continue the run in `out` from its last complete iteration."""
+    rundir = RunDir.open(out)
+    config = rundir.config()
+    try:
+        backend, icrl_cfg = build(config)
+    except (KeyError, TypeError) as exc:
+        raise RunDirError(f"{out}/config.yaml is incomplete ({exc})") from None
+    loop = ICRL(backend, icrl_cfg, rundir, on_event)
+    saved = rundir.state()
+    state = LoopState.from_dict(saved) if saved is not None else None
+    if state is not None:
+        loop.policies = rundir.load_policies(state, backend)
+    state = loop.run(state)
+    return finish(loop, state, rundir), rundir
+
+
+def finish(loop: ICRL, state: LoopState, rundir: RunDir) -> dict:
+    out = summary(state, loop.config, loop.spec, loop.delta, getattr(loop.backend, "tabular", False))
+    rundir.write_json("summary.json", out)
+    return out

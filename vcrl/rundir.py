@@ -1,0 +1,123 @@
+"""The run directory: crash-safe artifacts of an ICRL run, and resuming from them.
+
+    config.yaml        the fully resolved configuration (seed, versions, layout)
+    state.json         the checkpoint: loop state after the last complete iteration
+    iterations.jsonl   one JSON line per iteration
+    policies/          policy checkpoints, <subsystem>-<steps>.npz
+    summary.json       the outcome
+    plots/, report.html
+
+Every write goes to a temporary file that is then renamed, so a crash at any
+moment (SIGKILL included) leaves the previous complete iteration intact.
+Policy files are named by step count and written before the checkpoint that
+refers to them, so a checkpoint never points at a half-written policy.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import yaml
+
+
+class RunDirError(ValueError):
+    """The directory is not a run, or cannot hold a new one."""
+
+
+def write_atomic(path: str | Path, data: str | bytes) -> None:
+    """Write to a temporary file beside `path`, fsync, then rename over `path`."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise OSError(f"directory {path.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb" if isinstance(data, bytes) else "w") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _json(obj) -> str:
+    return json.dumps(obj, default=lambda x: x.item() if hasattr(x, "item") else list(x))
+
+
+class RunDir:
+    """A run's directory; `create` a new one or `open` an existing one to resume."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+
+    @property
+    def policy_dir(self) -> Path:
+        return self.path / "policies"
+
+    @classmethod
+    def create(cls, path: str | Path, config: dict) -> RunDir:
+        run = cls(path)
+        if (run.path / "state.json").exists() or (run.path / "config.yaml").exists():
+            raise RunDirError(f"{run.path} already holds a run: resume it with --resume, or choose another --out")
+        if run.path.exists() and not run.path.is_dir():
+            raise RunDirError(f"{run.path} exists and is not a directory")
+        run.policy_dir.mkdir(parents=True, exist_ok=True)
+        (run.path / "plots").mkdir(exist_ok=True)
+        write_atomic(run.path / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+        return run
+
+    @classmethod
+    def open(cls, path: str | Path) -> RunDir:
+        run = cls(path)
+        if not (run.path / "config.yaml").is_file():
+            raise RunDirError(f"{run.path} is not a vcrl run directory (no config.yaml)")
+        return run
+
+    def config(self) -> dict:
+        try:
+            data = yaml.safe_load((self.path / "config.yaml").read_text())
+        except (OSError, yaml.YAMLError) as exc:
+            raise RunDirError(f"cannot read {self.path / 'config.yaml'}: {type(exc).__name__}") from None
+        if not isinstance(data, dict):
+            raise RunDirError(f"{self.path / 'config.yaml'} is not a run configuration")
+        return data
+
+    def state(self) -> dict | None:
+        """The last checkpoint, or None if the run never finished an iteration."""
+        p = self.path / "state.json"
+        if not p.exists():
+            return None
+        try:
+            return json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise RunDirError(f"cannot read {p}: {type(exc).__name__}") from None
+
+    def checkpoint(self, state, policies: dict, backend) -> None:
+        """Save changed policies, then the loop state (the commit point), then the derived files."""
+        for name, policy in policies.items():
+            rec = state.subsystems[name]
+            fname = f"{name}-{rec.steps:010d}.npz"
+            backend.save(name, policy, self.policy_dir / fname, {"iteration": state.iteration})
+            rec.policy_file = fname
+        write_atomic(self.path / "state.json", _json(state.to_dict()))
+        write_atomic(self.path / "iterations.jsonl", "".join(_json(r) + "\n" for r in state.history))
+        keep = {r.policy_file for r in state.subsystems.values()}
+        for f in self.policy_dir.glob("*.npz"):
+            if f.name not in keep:
+                f.unlink(missing_ok=True)
+
+    def load_policies(self, state, backend) -> dict:
+        return {
+            name: backend.load(name, self.policy_dir / rec.policy_file)
+            for name, rec in state.subsystems.items()
+            if rec.policy_file is not None
+        }
+
+    def write_json(self, name: str, obj) -> Path:
+        p = self.path / name
+        write_atomic(p, json.dumps(obj, indent=2, default=lambda x: x.item() if hasattr(x, "item") else list(x)) + "\n")
+        return p
