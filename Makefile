@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/vcrl plan labyrinth
+	$(BIN)/vcrl run labyrinth
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -28,7 +28,8 @@ def _child(solver: str, n: int, seed: int, repeats: int, limit: float, queue) ->
     # Subsystems part-way through training: estimates in [0.9, 1) for 60%, 10% of them converged;
     # the task asks for 90% of the best reach the caps allow, so the problem is feasible but tight.
     spec = random_spec(n, seed, p_converged=0.1, estimate_low=0.9)
-    capped = max_reach(build_hlm(spec), build_hlm(spec).upper).value
+    base = build_hlm(spec)
+    capped = max_reach(base, base.upper).value
     hlm = build_hlm(spec.with_delta(1.0 - 0.9 * capped))
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     options = {"time_limit": limit} if solver != "exact" else {}

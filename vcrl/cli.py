@@ -9,9 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 from vcrl import __version__
@@ -27,28 +25,16 @@ class _Parser(argparse.ArgumentParser):
 
 
 def write_atomic(path: str | Path, text: str) -> None:
-    """Write to a temporary file beside `path`, then rename: a crash never leaves half a file."""
+    """Atomic write (see vcrl.rundir.write_atomic); any failure becomes one line and exit status 2."""
+    from vcrl.rundir import write_atomic as _write
+
     path = Path(path)
-    if not path.parent.exists():
-        raise UsageError(f"cannot write {path}: directory {path.parent} does not exist")
     if path.is_dir():
         raise UsageError(f"cannot write {path}: it is a directory")
     try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        _write(path, text)
     except OSError as exc:
         raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
-        raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _json_default(x):
@@ -70,8 +56,8 @@ def _clean(x):
     return x
 
 
-def print_json(obj) -> None:
-    sys.stdout.write(json.dumps(_clean(obj), default=_json_default, indent=2) + "\n")
+def print_json(obj, indent: int | None = 2) -> None:
+    sys.stdout.write(json.dumps(_clean(obj), default=_json_default, indent=indent) + "\n")
 
 
 # ---------------------------------------------------------------- plan
@@ -217,6 +203,75 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    from vcrl.report import write_report
+    from vcrl.rundir import RunDir
+
+    run = RunDir.open(args.dir)
+    path = write_report(run.path)
+    print(path)
+    return 0
+
+
+def cmd_verify(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from vcrl import experiment
+
+    out = experiment.verify(Path(args.dir), args.rollouts, args.seed)
+    if args.json:
+        print_json(out)
+        return 0
+    table = Table(title=f"verification of {args.dir}")
+    for col in ("subsystem", "steps", "exact inf σ", "recorded", "rollout mean", "CP lower bound", "rollouts"):
+        table.add_column(col, justify="left" if col == "subsystem" else "right")
+    f = lambda x: "-" if x is None else f"{x:.4f}"  # noqa: E731
+    for n, s in out["subsystems"].items():
+        table.add_row(n, f"{s['steps']:,}", f(s["exact"]), f(s["recorded_exact"]), f(s["estimate"]), f(s["lower_bound"]), str(s["rollouts"]))
+    con = Console()
+    con.print(table)
+    con.print(
+        f"route {' -> '.join(out['route']) or '-'}: guaranteed {out['guaranteed_success']:.4f}, exact {f(out['exact_success'])}, "
+        f"empirical {out['empirical_success']:.4f} ({out['rollouts']} rollouts); Theorem 1 {'holds' if out['theorem1_holds'] else 'VIOLATED'}"
+    )
+    return 0
+
+
+def cmd_baseline(args) -> int:
+    from rich.console import Console
+
+    from vcrl import experiment
+
+    console = Console(stderr=True)
+
+    def on_event(ev):
+        console.print(f"monolithic PPO: {ev['steps']:>11,} steps, exact task success {ev['success']:.4f}")
+
+    out = experiment.monolithic(args.layout, experiment.load_config(args.config), args.seed, args.max_steps, args.delta, on_event)
+    if args.json:
+        print_json(out)
+    else:
+        Console().print(
+            f"monolithic PPO on {args.layout}: {out['status']} after {out['total_steps']:,} steps, "
+            f"exact success {out['exact_success']:.4f} (required {1 - out['delta']:.4f}), {out['wall_time_s']:.1f} s"
+        )
+    return 0
+
+
+def cmd_export_mdp(args) -> int:
+    from vcrl.envs.export import export_mdp, export_prism
+
+    if args.prism is not None and not args.prism.strip():
+        raise UsageError("--prism needs a file name")
+    data = export_mdp(args.layout)
+    if args.prism:
+        write_atomic(args.prism, export_prism(args.layout))
+    if args.json or not args.prism:
+        print_json(data, indent=None)
+    return 0
+
+
 # ---------------------------------------------------------------- entry point
 
 
@@ -244,6 +299,36 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true", help="print summary.json on stdout")
     run.add_argument("--no-report", action="store_true", help="do not write report.html")
     run.set_defaults(func=cmd_run)
+
+    rep = sub.add_parser("report", help="write report.html for a run directory")
+    rep.add_argument("dir")
+    rep.set_defaults(func=cmd_report)
+
+    ver = sub.add_parser("verify", help="re-check a run's saved policies without training")
+    ver.add_argument("dir")
+    ver.add_argument("--rollouts", type=int, help="rollouts per subsystem (default: the run's)")
+    ver.add_argument("--seed", type=int, help="seed of the fresh rollouts")
+    ver.add_argument("--json", action="store_true")
+    ver.set_defaults(func=cmd_verify)
+
+    base = sub.add_parser("baseline", help="baselines to compare ICRL against")
+    base_sub = base.add_subparsers(dest="baseline", required=True, parser_class=_Parser)
+    mono = base_sub.add_parser("monolithic", help="one PPO policy from the initial state to the target")
+    mono.add_argument("layout")
+    mono.add_argument("--max-steps", type=int, default=30_000_000)
+    mono.add_argument("--seed", type=int, default=0)
+    mono.add_argument("--delta", type=float)
+    mono.add_argument("--config", help="YAML file with ppo and loop parameters")
+    mono.add_argument("--json", action="store_true")
+    mono.set_defaults(func=cmd_baseline)
+
+    env = sub.add_parser("env", help="environment tools")
+    env_sub = env.add_subparsers(dest="env_command", required=True, parser_class=_Parser)
+    exp = env_sub.add_parser("export-mdp", help="the layout's tabular MDP as JSON (or PRISM)")
+    exp.add_argument("layout", help="labyrinth, or a layout file")
+    exp.add_argument("--json", action="store_true", help="print the JSON object on stdout")
+    exp.add_argument("--prism", metavar="FILE", help="write the MDP in the PRISM language")
+    exp.set_defaults(func=cmd_export_mdp)
     return parser
 
 

@@ -137,3 +137,97 @@ def finish(loop: ICRL, state: LoopState, rundir: RunDir) -> dict:
     out = summary(state, loop.config, loop.spec, loop.delta, getattr(loop.backend, "tabular", False))
     rundir.write_json("summary.json", out)
     return out
+
+
+def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> dict:
+    """Re-check a run's saved policies without training: exact sigma where tabular, fresh rollouts, composite."""
+    from vcrl.hlm import build_hlm, max_reach
+    from vcrl.icrl import certified_spec, derive_seed
+    from vcrl.verify.estimate import subsystem_confidence
+
+    rundir = RunDir.open(out)
+    config = rundir.config()
+    backend, cfg = build(config)
+    saved = rundir.state()
+    if saved is None:
+        raise RunDirError(f"{out} has no completed iteration to verify")
+    state = LoopState.from_dict(saved)
+    policies = rundir.load_policies(state, backend)
+    n = rollouts or cfg.estimate_rollouts
+    base = derive_seed(cfg.seed if seed is None else seed, 10**6, 0, 3)
+    conf = subsystem_confidence(cfg.confidence, len(backend.spec.subsystems))
+    subs = {}
+    for k, c in enumerate(backend.spec.subsystems):
+        pol = policies.get(c.name)
+        est = backend.estimate(c.name, pol, n, conf, base + k)
+        exact = backend.exact(c.name, pol) if backend.tabular else None
+        subs[c.name] = {
+            "trained": pol is not None,
+            "steps": state.subsystems[c.name].steps,
+            "exact": None if exact is None else exact.infimum,
+            "recorded_exact": state.subsystems[c.name].exact,
+            "estimate": est.mean,
+            "lower_bound": est.lower_bound,
+            "rollouts": est.rollouts,
+        }
+        if exact is not None:
+            state.subsystems[c.name].lower_bound = exact.infimum
+    delta = cfg.delta if cfg.delta is not None else backend.spec.task.delta
+    hlm = build_hlm(certified_spec(backend.spec, state, delta))
+    plan = max_reach(hlm, hlm.lower)
+    comp = backend.composite(hlm, plan.policy, policies, max(n, 300), base + 99)
+    return {
+        "run": str(out),
+        "route": list(plan.path),
+        "guaranteed_success": plan.value,
+        "exact_success": comp["exact"],
+        "empirical_success": comp["successes"] / comp["rollouts"],
+        "rollouts": comp["rollouts"],
+        "theorem1_holds": comp["exact"] is None or comp["exact"] >= plan.value - 1e-9,
+        "subsystems": subs,
+    }
+
+
+def monolithic(layout: str, user: dict, seed: int, max_steps: int, delta: float | None, on_event=None) -> dict:
+    """The monolithic PPO baseline: one policy from the initial state to the target, same PPO settings.
+
+    Trains in chunks of the loop's N_train steps until the exact success of
+    the task policy (tabular) reaches 1 - delta or `max_steps` is spent.
+    """
+    from vcrl.envs import jax_env as je
+    from vcrl.envs.backend import LabyrinthBackend
+    from vcrl.envs.layout import load_layout
+    from vcrl.verify.exact import subtask_success
+
+    t0 = time.perf_counter()
+    config = resolve(layout, user, seed, delta)
+    lay = load_layout(layout)
+    ppo = dict(config["ppo"])
+    ppo["hidden"] = tuple(ppo["hidden"])
+    backend = LabyrinthBackend(lay, ppo=ppo)
+    params = je.make_params(lay, None)
+    d = config["loop"]["delta"] if config["loop"]["delta"] is not None else lay.delta
+    chunk = config["loop"]["n_train"]
+    state = backend.algo.init(params, seed)
+    success, curve = 0.0, []
+    while int(state.steps) < max_steps:
+        state = backend.algo.train(state, params, min(chunk, max_steps - int(state.steps)))
+        table = backend.algo.action_probs(state.params, backend.features)
+        success = subtask_success(backend.mdp, table, {lay.initial_state}, lay.target, lay.task_horizon).infimum
+        curve.append((int(state.steps), success))
+        if on_event:
+            on_event({"event": "monolithic", "steps": int(state.steps), "success": success})
+        if success >= 1 - d:
+            break
+    return {
+        "status": "satisfied" if success >= 1 - d else "budget_exhausted",
+        "seed": seed,
+        "total_steps": int(state.steps),
+        "wall_time_s": time.perf_counter() - t0,
+        "delta": d,
+        "exact_success": success,
+        "guaranteed_success": success,
+        "confidence": None,
+        "task_horizon": lay.task_horizon,
+        "curve": curve,
+    }

@@ -51,8 +51,12 @@ class MetaPolicy:
 
     @property
     def probs(self) -> np.ndarray:
-        """Dense (n_states, n_subsystems) view; n_subsystems is taken as the largest index + 1 if unknown."""
-        n = 1 + max((k for r in self.rows for k in r), default=-1)
+        """Dense view, as wide as the largest subsystem index used + 1; `dense(n)` gives a fixed width."""
+        return self.dense(1 + max((k for r in self.rows for k in r), default=-1))
+
+    def dense(self, n_subsystems: int) -> np.ndarray:
+        """The (n_states, n_subsystems) array of probabilities."""
+        n = n_subsystems
         out = np.zeros((len(self.rows), n))
         for s, r in enumerate(self.rows):
             for k, v in r.items():

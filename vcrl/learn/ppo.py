@@ -70,14 +70,26 @@ class PPOConfig:
     network: str = "mlp"  # "mlp" or "cnn" (Nature-DQN torso for image features)
 
     def __post_init__(self):
+        for name in ("n_envs", "n_steps", "minibatch_size", "n_epochs"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive")
         if self.rollout_size % self.minibatch_size:
             raise ValueError(
                 f"n_envs * n_steps = {self.rollout_size} must be a multiple of minibatch_size = {self.minibatch_size}"
             )
-        for name in ("n_envs", "n_steps", "minibatch_size", "n_epochs"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive")
+        for name in ("gamma", "gae_lambda"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)!r}")
+        for name in ("clip", "learning_rate", "max_grad_norm", "adam_eps"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if not self.vf_coef >= 0:
+            raise ValueError(f"vf_coef must be non-negative, got {self.vf_coef!r}")
+        if self.network not in ("mlp", "cnn"):
+            raise ValueError(f"unknown network {self.network!r}; use 'mlp' or 'cnn'")
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        if any(h <= 0 for h in self.hidden):
+            raise ValueError(f"hidden layer sizes must be positive, got {self.hidden}")
 
     @property
     def rollout_size(self) -> int:

@@ -387,14 +387,20 @@ class SB3Trainer:
             raise PolicyFileError(f"{zip_path} does not match its sidecar {meta_path.name} (corrupt or replaced)")
         caller = _get_rng()
         try:
+            from stable_baselines3.common.save_util import load_from_zip_file
+
+            try:  # first read it, so that a broken file is not mistaken for one that does not fit
+                saved, _, _ = load_from_zip_file(io.BytesIO(data), device=self.device)
+                if not isinstance(saved, dict) or "observation_space" not in saved:
+                    raise ValueError("no data")
+            except Exception as exc:  # noqa: BLE001 - any failure to unzip, unpickle or read the state dicts
+                raise PolicyFileError(f"{zip_path} is not a readable SB3 model ({type(exc).__name__})") from None
             venv = self.make_vec_env(name)
             try:
                 model = self.algorithm.load(io.BytesIO(data), env=venv, device=self.device)
-            except ValueError as exc:  # SB3's space check, or mismatching kwargs
+            except (ValueError, KeyError, RuntimeError) as exc:  # SB3's space check, or mismatching state dicts
                 msg = " ".join(str(exc).split())
                 raise PolicyFileError(f"{zip_path} does not fit this trainer: {msg}") from None
-            except Exception as exc:  # noqa: BLE001 - any failure to unpickle or to read the state dicts
-                raise PolicyFileError(f"{zip_path} is not a readable SB3 model ({type(exc).__name__})") from None
             if int(model.num_timesteps) != meta.get("steps"):
                 raise PolicyFileError(f"{zip_path} has {model.num_timesteps} steps, its sidecar says {meta.get('steps')}")
             rng = _get_rng()  # SB3 reseeded the generators from the model's seed

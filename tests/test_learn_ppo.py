@@ -1,0 +1,339 @@
+"""vcrl's JAX PPO: it learns, it continues, it does not recompile per subsystem, and its files are checked.
+
+Compiling the update takes ~10 s here, so one trainer (`ALGO`, paper settings)
+is shared by every test of this module; the step counts are small.  Success
+is measured exactly (`subtask_success` on the policy's action table over all
+1600 labyrinth states), not by rollouts.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import dataclasses  # noqa: E402
+import io  # noqa: E402
+import json  # noqa: E402
+import zipfile  # noqa: E402
+from typing import NamedTuple  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from vcrl import __version__  # noqa: E402
+from vcrl.envs import jax_env as je  # noqa: E402
+from vcrl.envs.layout import load_layout  # noqa: E402
+from vcrl.envs.tabular import tabular_model  # noqa: E402
+from vcrl.learn import io as policy_io  # noqa: E402
+from vcrl.learn.io import PolicyFileError, load_policy, read_metadata, save_policy  # noqa: E402
+from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig, _init_fn, _update_fn  # noqa: E402
+from vcrl.learn.rollout import rollout_counts  # noqa: E402
+from vcrl.verify.exact import subtask_success  # noqa: E402
+
+LAYOUT = load_layout("labyrinth")
+MDP = tabular_model(LAYOUT)
+
+
+def _start(row, params):
+    return je.EnvState(row[0], row[1], row[2], jnp.zeros((), jnp.int32))
+
+
+ENV = FunctionalEnv(je.reset, je.step, je.onehot, _start, n_actions=3)
+ALGO = PPO(ENV, PPOConfig())
+STATES = np.array(MDP.states, dtype=np.int32)
+
+
+def all_features(params) -> jax.Array:
+    z = jnp.zeros(len(STATES), jnp.int32)
+    return je.onehot(je.EnvState(jnp.asarray(STATES[:, 0]), jnp.asarray(STATES[:, 1]), jnp.asarray(STATES[:, 2]), z), params)
+
+
+def exact_success(algo: PPO, params, name: str) -> float:
+    c = LAYOUT.subsystem(name)
+    table = algo.action_probs(params, all_features(je.make_params(LAYOUT, name)))
+    return subtask_success(MDP, table, c.entry, c.exit, c.horizon).infimum
+
+
+def uniform_success(name: str) -> float:
+    c = LAYOUT.subsystem(name)
+    return subtask_success(MDP, np.full((MDP.n_states, 3), 1 / 3), c.entry, c.exit, c.horizon).infimum
+
+
+def tree_equal(a, b) -> bool:
+    la, ta = jax.tree_util.tree_flatten(a)
+    lb, tb = jax.tree_util.tree_flatten(b)
+    return ta == tb and all(
+        np.asarray(x).dtype == np.asarray(y).dtype and np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb)
+    )
+
+
+def subsystem_meta(name: str) -> dict:
+    c = LAYOUT.subsystem(name)
+    return {"name": name, "entry": sorted(map(list, c.entry)), "exit": sorted(map(list, c.exit)), "horizon": c.horizon}
+
+
+# ---------------------------------------------------------------- learning
+
+
+def test_ppo_learns_c0_well_above_the_uniform_policy():
+    """30 rollouts (15,360 steps) raise c0's exact success from ~0.11 to ~0.9 (0.89-0.92 over seeds 0-4)."""
+    params = je.make_params(LAYOUT, "c0")
+    baseline = uniform_success("c0")
+    assert 0.10 < baseline < 0.13
+    state = ALGO.init(params, seed=0)
+    assert abs(exact_success(ALGO, state.params, "c0") - baseline) < 0.05  # the initial policy is near uniform
+    seen = []
+    state = ALGO.train(state, params, 30 * 512, callback=lambda i, n, s, m: seen.append((i, n, int(s.steps))))
+    assert seen[-1] == (30, 30, 30 * 512) and len(seen) == 30
+    learned = exact_success(ALGO, state.params, "c0")
+    assert learned >= 0.6 and learned >= baseline + 0.4, (baseline, learned)
+
+
+# ---------------------------------------------------------------- continuing, determinism
+
+
+@pytest.fixture(scope="module")
+def c2_runs():
+    params = je.make_params(LAYOUT, "c2")
+    s0 = ALGO.init(params, seed=1)
+    s1 = ALGO.train(s0, params, 1024)
+    s2 = ALGO.train(s1, params, 1024)
+    one_go = ALGO.train(s0, params, 2048)
+    return params, s0, s1, s2, one_go
+
+
+def test_training_continues_and_counts_steps(c2_runs):
+    _, s0, s1, s2, _ = c2_runs
+    assert int(s0.steps) == 0 and int(s1.steps) == 1024 and int(s2.steps) == 2048
+    assert not tree_equal(s0.params, s1.params) and not tree_equal(s1.params, s2.params)
+    assert not tree_equal(s1.opt_state, s2.opt_state)
+    assert not np.array_equal(np.asarray(s1.key), np.asarray(s2.key))
+
+
+def test_two_calls_equal_one_call(c2_runs):
+    _, _, _, s2, one_go = c2_runs
+    assert tree_equal(s2, one_go)  # params, optimiser, environments in progress, key, steps
+
+
+def test_whole_rollouts_and_at_least_one():
+    s = ALGO.init(je.make_params(LAYOUT, "c0"), seed=3)
+    params = je.make_params(LAYOUT, "c0")
+    assert int(ALGO.train(s, params, 1).steps) == 512
+    assert int(ALGO.train(s, params, 513).steps) == 1024
+
+
+def test_saved_and_loaded_state_continues_exactly(tmp_path, c2_runs):
+    params, s0, s1, s2, _ = c2_runs
+    path = tmp_path / "c2.npz"
+    save_policy(path, s1, subsystem=subsystem_meta("c2"), steps=int(s1.steps), algorithm="ppo",
+                config=dataclasses.asdict(ALGO.config), extra={"seed": 1})
+    loaded, meta = load_policy(path, s0)
+    assert tree_equal(loaded, s1)
+    assert tree_equal(ALGO.train(loaded, params, 1024), s2)
+    assert meta["steps"] == 1024 and meta["subsystem"]["name"] == "c2" and meta["extra"] == {"seed": 1}
+
+
+def test_switching_subsystems_does_not_recompile():
+    update, init = _update_fn(ALGO), _init_fn(ALGO)
+    ALGO.train(ALGO.init(je.make_params(LAYOUT, "c0"), 0), je.make_params(LAYOUT, "c0"), 512)  # compiled once
+    before = (update._cache_size(), init._cache_size())
+    assert before == (1, 1)
+    for name in ("c1", "c4", "c5", "c9", "c11"):
+        params = je.make_params(LAYOUT, name)
+        ALGO.train(ALGO.init(params, 7), params, 512)
+    other_horizon = je.make_params(LAYOUT, "c3", horizon=37)
+    ALGO.train(ALGO.init(other_horizon, 7), other_horizon, 512)
+    assert (update._cache_size(), init._cache_size()) == before
+    assert _update_fn(PPO(ENV, PPOConfig())) is update  # an equal trainer shares the compiled update
+
+
+# ---------------------------------------------------------------- configuration
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"n_envs": 3, "n_steps": 10}, "multiple of minibatch_size"),
+        ({"minibatch_size": 0}, "minibatch_size"),
+        ({"minibatch_size": -64}, "minibatch_size must be positive"),
+        ({"n_envs": 0}, "n_envs"),
+        ({"n_steps": -64, "n_envs": -8}, "positive"),
+        ({"n_epochs": 0}, "n_epochs must be positive"),
+        ({"gamma": 1.5}, "gamma"),
+        ({"gae_lambda": -0.1}, "gae_lambda"),
+        ({"clip": 0.0}, "clip"),
+        ({"learning_rate": 0.0}, "learning_rate"),
+        ({"vf_coef": -1.0}, "vf_coef"),
+        ({"max_grad_norm": 0.0}, "max_grad_norm"),
+        ({"network": "transformer"}, "network"),
+        ({"hidden": (64, 0)}, "hidden"),
+    ],
+)
+def test_config_validation(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        PPOConfig(**kwargs)
+
+
+def test_config_defaults_are_the_papers():
+    c = PPOConfig()
+    assert (c.gamma, c.gae_lambda, c.clip, c.ent_coef, c.vf_coef, c.learning_rate) == (0.99, 0.95, 0.2, 0.0, 0.5, 2.5e-4)
+    assert (c.minibatch_size, c.n_epochs, c.n_envs * c.n_steps, c.hidden) == (64, 10, 512, (64, 64))
+    assert PPOConfig(hidden=[32, 32]).hidden == (32, 32)
+
+
+# ---------------------------------------------------------------- continuous actions
+
+
+class PointState(NamedTuple):
+    x: jax.Array
+    t: jax.Array
+
+
+class PointStep(NamedTuple):
+    state: PointState
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+
+
+def _point_start(row, horizon):
+    return PointState(jnp.asarray(row[0], jnp.float32), jnp.zeros((), jnp.int32))
+
+
+def _point_reset(key, horizon):
+    s = PointState(jax.random.uniform(key, (), jnp.float32, -0.5, 0.5), jnp.zeros((), jnp.int32))
+    return s, s.x[None]
+
+
+def _point_step(key, s, action, horizon):
+    """x moves by 0.1 a (a clipped to [-1, 1] by the trainer); success when x > 1, within `horizon` steps."""
+    x = s.x + 0.1 * action[0]
+    t = s.t + 1
+    success = x > 1.0
+    return PointStep(PointState(x, t), success.astype(jnp.float32), success, (t >= horizon) & ~success)
+
+
+def _point_features(s, horizon):
+    return s.x[None]
+
+
+def test_continuous_actions_gaussian_head_trains():
+    env = FunctionalEnv(_point_reset, _point_step, _point_features, _point_start, action_dim=1)
+    algo = PPO(env, PPOConfig(n_envs=4, n_steps=32, minibatch_size=64, n_epochs=2))
+    assert algo.continuous
+    horizon = jnp.asarray(30, jnp.int32)
+    state = algo.init(horizon, seed=0)
+    assert any("log_std" in jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(state.params)[0])
+    metrics = []
+    state = algo.train(state, horizon, 256, callback=lambda i, n, s, m: metrics.append(jax.device_get(m)))
+    assert int(state.steps) == 256 and len(metrics) == 2
+    for m in metrics:
+        assert all(np.isfinite(v) for v in m.values())
+        assert abs(float(m["entropy"]) - 0.5 * np.log(2 * np.pi * np.e)) < 0.05  # log_std starts at 0
+    origin = np.zeros((1, 1), np.float32)
+    before, _ = rollout_counts(algo, state.params, horizon, origin, 500, 30, seed=0)
+    state = algo.train(state, horizon, 6400)
+    after, steps = rollout_counts(algo, state.params, horizon, origin, 500, 30, seed=0)
+    assert int(state.steps) == 256 + 6400
+    assert before[0] < 100 and after[0] > 250, (before, after)  # it learns to push right (~1% -> ~99%)
+    assert 500 * 10 <= steps <= 500 * 30
+
+
+# ---------------------------------------------------------------- the policy file
+
+
+@pytest.fixture
+def saved(tmp_path, c2_runs):
+    _, s0, s1, _, _ = c2_runs
+    path = tmp_path / "policy.npz"
+    save_policy(path, s1, subsystem=subsystem_meta("c2"), steps=int(s1.steps), algorithm="ppo",
+                config=dataclasses.asdict(ALGO.config))
+    return path, s0, s1
+
+
+def _one_line_error(path, template) -> str:
+    with pytest.raises(PolicyFileError) as info:
+        load_policy(path, template)
+    msg = str(info.value)
+    assert "\n" not in msg and msg
+    return msg
+
+
+def test_round_trip_and_metadata(saved):
+    path, s0, s1 = saved
+    loaded, meta = load_policy(path, s0)
+    assert tree_equal(loaded, s1)
+    assert meta["format"] == "vcrl-policy" and meta["format_version"] == policy_io.FORMAT_VERSION
+    assert meta["vcrl_version"] == __version__ and meta["algorithm"] == "ppo" and meta["steps"] == 1024
+    assert meta["subsystem"] == subsystem_meta("c2") and meta["config"]["hidden"] == [64, 64]
+    assert read_metadata(path) == meta
+    assert not list(path.parent.glob("*.tmp"))  # the atomic write left nothing behind
+    with zipfile.ZipFile(path) as z:  # documented layout: __meta__ plus leaf_NNNNN, no pickles
+        names = sorted(z.namelist())
+    assert names[0] == "__meta__.npy" and all(n.startswith("leaf_") for n in names[1:])
+    assert len(names) - 1 == len(jax.tree_util.tree_leaves(s1))
+
+
+def test_missing_file(tmp_path, c2_runs):
+    assert "not found" in _one_line_error(tmp_path / "nothing.npz", c2_runs[1])
+
+
+@pytest.mark.parametrize("content", [b"", b"garbage" * 100, b"PK\x03\x04" + bytes(300), json.dumps({"a": 1}).encode()])
+def test_corrupt_file(tmp_path, c2_runs, content):
+    path = tmp_path / "bad.npz"
+    path.write_bytes(content)
+    assert "bad.npz" in _one_line_error(path, c2_runs[1])
+
+
+def test_truncated_file(saved):
+    path, s0, _ = saved
+    data = path.read_bytes()
+    for cut in (10, len(data) // 2, len(data) - 1):
+        path.write_bytes(data[:cut])
+        _one_line_error(path, s0)
+
+
+def test_flipped_byte_in_a_leaf(saved):
+    path, s0, _ = saved
+    data = bytearray(path.read_bytes())
+    with zipfile.ZipFile(io.BytesIO(bytes(data))) as z:
+        info = z.getinfo("leaf_00003.npy")
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra)
+    data[start + info.compress_size - 2] ^= 0xFF  # inside the array bytes, past the .npy header
+    path.write_bytes(bytes(data))
+    assert "corrupt" in _one_line_error(path, s0)
+
+
+def _rewrite_meta(path, **changes):
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(bytes(arrays["__meta__"]).decode())
+    meta.update(changes)
+    arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    np.savez(path, **arrays)
+
+
+def test_other_format_version(saved):
+    path, s0, _ = saved
+    _rewrite_meta(path, format_version=99, vcrl_version="9.9.9")
+    msg = _one_line_error(path, s0)
+    assert "version 99" in msg and "9.9.9" in msg and str(policy_io.FORMAT_VERSION) in msg
+
+
+def test_not_a_vcrl_policy(saved):
+    path, s0, _ = saved
+    _rewrite_meta(path, format="something-else")
+    assert "not a vcrl policy file" in _one_line_error(path, s0)
+
+
+def test_file_of_another_trainer_structure(saved):
+    path, _, _ = saved
+    params = je.make_params(LAYOUT, "c2")
+    narrow = PPO(ENV, PPOConfig(hidden=(32, 32))).init(params, 0)
+    assert "does not fit" in _one_line_error(path, narrow)
+    wide_batch = PPO(ENV, PPOConfig(n_envs=16)).init(params, 0)  # same leaves, other environment-state shapes
+    msg = _one_line_error(path, wide_batch)
+    assert "does not fit" in msg and "shape" in msg
