@@ -38,8 +38,8 @@ def _child(solver: str, n: int, seed: int, repeats: int, limit: float, queue) ->
         t0 = time.perf_counter()
         try:
             result = make_solver(solver, **options).solve(hlm)
-        except RuntimeError as exc:  # time limit reached before optimality was proven
-            queue.put({"error": str(exc), "elapsed": time.perf_counter() - t0})
+        except Exception as exc:  # a time limit, or Gurobi's size-limited licence
+            queue.put({"error": f"{type(exc).__name__}: {exc}", "elapsed": time.perf_counter() - t0})
             return
         times.append(time.perf_counter() - t0)
     queue.put(
@@ -101,7 +101,8 @@ def main() -> None:
         t_ex = statistics.median(ex["times"])
         for s, r in res.items():
             if "error" in r:
-                print(f"| {n} | {ex['hlm_states']} | {s} | timeout | - | > {r['elapsed']:.1f} | > {r['elapsed'] / t_ex:.0f}x | - | - | - |")
+                what = "licence limit" if "size-limited" in r["error"] else "timeout"
+                print(f"| {n} | {ex['hlm_states']} | {s} | {what} | - | > {r['elapsed']:.1f} | > {r['elapsed'] / t_ex:.0f}x | - | - | - |")
                 continue
             t = statistics.median(r["times"])
             same = "-"

@@ -230,12 +230,16 @@ class ICRL:
             self._emit("iteration", record=record)
             if state.status is not None:
                 break
+        if not state.history:  # ended before any training (e.g. infeasible from the start): record the plan
+            record = self._evaluate(state, dec, None, 0, 0.0)
+            record["iteration"] = 0
+            state.history.append(record)
         state.elapsed_s = time.perf_counter() - t_start
         if self.rundir is not None:
             self.rundir.checkpoint(state, {}, be)
         return state
 
-    def _evaluate(self, state: LoopState, dec, trained: str, n_steps: int, train_time: float) -> dict:
+    def _evaluate(self, state: LoopState, dec, trained: str | None, n_steps: int, train_time: float) -> dict:
         """Replan on certified values and evaluate the composition (the curves of Figure 4)."""
         cfg, be = self.config, self.backend
         spec_c = certified_spec(self.spec, state, self.delta)
@@ -260,10 +264,12 @@ class ICRL:
             "train_steps_per_s": n_steps / train_time if train_time > 0 else None,
             "total_steps": state.total_steps,
             "estimation_steps": state.estimation_steps,
-            "requirements": dec.requirements,
+            "requirements": dec.requirements or {n: None for n in state.subsystems},
             "objective": dec.objective,
             "planned_route": list(dec.path),
-            "subsystems": {n: asdict(r) | {"requirement": dec.requirements[n]} for n, r in state.subsystems.items()},
+            "subsystems": {
+                n: asdict(r) | {"requirement": (dec.requirements or {}).get(n)} for n, r in state.subsystems.items()
+            },
             "route": list(plan.path),
             "predicted_success": predicted.value,
             "predicted_route": list(predicted.path),

@@ -76,6 +76,8 @@ def plot_schedule(history: list[dict], plots: Path) -> Path:
     names = list(history[-1]["subsystems"]) if history else []
     fig, ax = plt.subplots(figsize=(8, 3.2))
     for h in history:
+        if h["trained"] is None:
+            continue
         y = names.index(h["trained"])
         ax.barh(y, h["steps_trained"], left=h["total_steps"] - h["steps_trained"], color=f"C{y % 10}")
     ax.set_yticks(range(len(names)), names)
@@ -160,7 +162,7 @@ def write_report(run_dir: str | Path) -> Path:
             last = h["planned_route"]
     names = list(history[-1]["subsystems"]) if history else []
     t1 = _table(
-        [[n] + [_fmt(h["requirements"][n]) for h in refinements] for n in names],
+        [[n] + [_fmt(h["requirements"].get(n)) for h in refinements] for n in names],
         ["subsystem"] + [f"iteration {h['iteration']}: {'-'.join(h['planned_route'])}" for h in refinements],
     )
     subs = summary.get("subsystems", {})

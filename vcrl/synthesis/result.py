@@ -24,13 +24,13 @@ class Infeasibility:
 
     def __str__(self) -> str:
         if not self.routes:
-            return f"no route reaches the goal (required {self.required:.6g})"
+            return f"no route reaches the goal (required {self.required:.10g})"
         parts = [
-            f"{'-'.join(r.path)} at most {r.max_success:.6g}"
+            f"{'-'.join(r.path)} at most {r.max_success:.10g}"
             + (f" (capped by {', '.join(r.blocking)})" if r.blocking else "")
             for r in self.routes
         ]
-        return f"the upper bounds allow at most {self.best_success:.6g} < {self.required:.6g}: " + "; ".join(parts)
+        return f"the upper bounds allow at most {self.best_success:.10g} < {self.required:.10g}: " + "; ".join(parts)
 
 
 @dataclass(frozen=True)
