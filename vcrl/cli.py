@@ -190,6 +190,9 @@ def cmd_run(args) -> int:
             raise UsageError("a layout is needed (e.g. 'labyrinth'), or --resume DIR")
         config = experiment.resolve(args.layout, experiment.load_config(args.config), args.seed, args.delta, args.trainer)
         out = Path(args.out) if args.out else experiment.default_out(config)
+        from vcrl.rundir import RunDir
+
+        RunDir.check_new(out)  # before the first progress line: bad input gets exactly one line on stderr
         console.print(f"vcrl run: {config['layout']['name']}, seed {config['loop']['seed']}, trainer {config['trainer']}, output {out}")
         summary, rundir = experiment.run(config, out, _progress_printer(console))
     if not args.no_report:

@@ -24,11 +24,12 @@ class ConfigError(ValueError):
     """A configuration file or value is invalid."""
 
 
-CONFIG_SECTIONS = {"trainer", "ppo", "loop"}
+CONFIG_SECTIONS = {"trainer", "env", "ppo", "loop"}
+ENV_KEYS = {"observation"}
 
 
 def load_config(path: str | Path | None) -> dict:
-    """A user configuration: {trainer: ppo|optimal, ppo: {PPOConfig fields}, loop: {ICRLConfig fields}}."""
+    """A user configuration: {trainer: ppo|optimal, env: {observation}, ppo: {PPOConfig fields}, loop: {ICRLConfig fields}}."""
     if path is None:
         return {}
     try:
@@ -44,7 +45,7 @@ def load_config(path: str | Path | None) -> dict:
     unknown = set(data) - CONFIG_SECTIONS
     if unknown:
         raise ConfigError(f"{path}: unknown config sections: {', '.join(sorted(map(str, unknown)))}")
-    for sec in ("ppo", "loop"):
+    for sec in ("env", "ppo", "loop"):
         if sec in data and not isinstance(data[sec], dict):
             raise ConfigError(f"{path}: '{sec}' must be a mapping")
     return data
@@ -72,6 +73,14 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
     trainer = trainer or user.get("trainer", "ppo")
     if trainer not in ("ppo", "optimal"):
         raise ConfigError(f"unknown trainer '{trainer}': choose ppo or optimal")
+    from vcrl.envs.backend import OBSERVATIONS
+
+    env = {"observation": "index", **user.get("env", {})}
+    unknown = set(env) - ENV_KEYS
+    if unknown:
+        raise ConfigError(f"unknown env parameters: {', '.join(sorted(map(str, unknown)))}")
+    if env["observation"] not in OBSERVATIONS:
+        raise ConfigError(f"unknown observation {env['observation']!r}: choose one of {', '.join(OBSERVATIONS)}")
     versions = {}
     for pkg in ("numpy", "scipy", "jax", "jaxlib", "flax", "optax", "minigrid", "gymnasium", "pyscipopt"):
         try:
@@ -85,6 +94,7 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "layout": {"name": lay.name, "source": lay.source, "text": resolve_layout_path(layout).read_text()},
         "trainer": trainer,
+        "env": env,
         "ppo": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(ppo).items()},
         "loop": asdict(icrl),
     }
@@ -98,7 +108,7 @@ def build(config: dict):
     lay = layout_from_dict(yaml.safe_load(config["layout"]["text"]), source=config["layout"]["source"])
     ppo = dict(config["ppo"])
     ppo["hidden"] = tuple(ppo["hidden"])
-    backend = LabyrinthBackend(lay, trainer=config["trainer"], ppo=ppo)
+    backend = LabyrinthBackend(lay, trainer=config["trainer"], ppo=ppo, **config.get("env", {}))
     return backend, ICRLConfig(**config["loop"])
 
 
@@ -204,7 +214,7 @@ def monolithic(layout: str, user: dict, seed: int, max_steps: int, delta: float 
     lay = load_layout(layout)
     ppo = dict(config["ppo"])
     ppo["hidden"] = tuple(ppo["hidden"])
-    backend = LabyrinthBackend(lay, ppo=ppo)
+    backend = LabyrinthBackend(lay, ppo=ppo, **config["env"])
     params = je.make_params(lay, None)
     d = config["loop"]["delta"] if config["loop"]["delta"] is not None else lay.delta
     chunk = config["loop"]["n_train"]

@@ -30,7 +30,7 @@ import numpy as np
 
 from vcrl.hlm import build_hlm, max_reach
 from vcrl.spec import Spec
-from vcrl.synthesis import decompose
+from vcrl.synthesis import SOLVERS, decompose
 from vcrl.verify.estimate import clopper_pearson_lower, clopper_pearson_upper, subsystem_confidence
 
 STATUSES = ("satisfied", "infeasible", "budget_exhausted")
@@ -65,8 +65,12 @@ class ICRLConfig:
             raise ValueError(f"confidence must lie in (0, 1), got {self.confidence!r}")
         if self.estimator not in ("exact", "rollouts"):
             raise ValueError(f"estimator must be 'exact' or 'rollouts', got {self.estimator!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        if not isinstance(self.capability_bounds, bool):
+            raise ValueError(f"capability_bounds must be true or false, got {self.capability_bounds!r}")
+        if not isinstance(self.solver, str) or self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
 
     @property
     def total_budget(self) -> int:
@@ -181,6 +185,8 @@ class ICRL:
         cfg, be = self.config, self.backend
         state = state or self.initial_state()
         if state.status is not None:
+            if self.rundir is not None:  # killed after the final state.json: rewrite the derived files
+                self.rundir.checkpoint(state, {}, be)
             return state
         t_start = time.perf_counter() - state.elapsed_s
         budget = cfg.total_budget

@@ -59,15 +59,27 @@ class RunDir:
         return self.path / "policies"
 
     @classmethod
+    def check_new(cls, path: str | Path) -> None:
+        """Raise RunDirError unless `path` can hold a new run (so a caller can check before it prints)."""
+        path = Path(path)
+        if (path / "state.json").exists() or (path / "config.yaml").exists():
+            raise RunDirError(f"{path} already holds a run: resume it with --resume, or choose another --out")
+        if path.exists() and not path.is_dir():
+            raise RunDirError(f"{path} exists and is not a directory")
+        above = next((a for a in path.absolute().parents if a.exists()), None)
+        if above is not None and not above.is_dir():
+            raise RunDirError(f"cannot create the run directory {path}: {above} is not a directory")
+
+    @classmethod
     def create(cls, path: str | Path, config: dict) -> RunDir:
         run = cls(path)
-        if (run.path / "state.json").exists() or (run.path / "config.yaml").exists():
-            raise RunDirError(f"{run.path} already holds a run: resume it with --resume, or choose another --out")
-        if run.path.exists() and not run.path.is_dir():
-            raise RunDirError(f"{run.path} exists and is not a directory")
-        run.policy_dir.mkdir(parents=True, exist_ok=True)
-        (run.path / "plots").mkdir(exist_ok=True)
-        write_atomic(run.path / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+        cls.check_new(run.path)
+        try:
+            run.policy_dir.mkdir(parents=True, exist_ok=True)
+            (run.path / "plots").mkdir(exist_ok=True)
+            write_atomic(run.path / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+        except OSError as exc:
+            raise RunDirError(f"cannot create the run directory {run.path}: {exc.strerror or exc}") from None
         return run
 
     @classmethod

@@ -26,6 +26,10 @@ from vcrl.spec import Spec  # noqa: E402
 from vcrl.verify.estimate import Estimate, estimate_from_counts, split_rollouts  # noqa: E402
 
 TRAINERS = ("ppo", "optimal")
+# Fully observable network inputs: the one-hot of the tabular state (what SB3 feeds an MLP for a
+# Discrete observation space), or one-hot x, y and d concatenated.  With the factored "xyd" input
+# PPO plateaus on c1 at ~0.95 exact success; with "index" it reaches 1.0 within 50k steps.
+OBSERVATIONS = ("index", "xyd")
 
 
 @dataclass(frozen=True)
@@ -43,11 +47,14 @@ class LabyrinthBackend:
     layout: Layout
     trainer: str = "ppo"
     ppo: dict = field(default_factory=dict)  # PPOConfig overrides
+    observation: str = "index"  # network input: "index" (one-hot of the state) or "xyd" (one-hot x, y, d)
 
     def __post_init__(self):
         self.layout = load_layout(self.layout)
         if self.trainer not in TRAINERS:
             raise ValueError(f"unknown trainer '{self.trainer}': choose one of {', '.join(TRAINERS)}")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"unknown observation '{self.observation}': choose one of {', '.join(OBSERVATIONS)}")
         self.mdp = tabular_model(self.layout)
         self.spec: Spec = self.layout.spec()
         self.tabular = True
@@ -61,12 +68,14 @@ class LabyrinthBackend:
         from vcrl.envs import jax_env as je
         from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig
 
+        index = self.observation == "index"
         env = FunctionalEnv(
             je.reset,
             je.step,
-            je.onehot,
+            je.state_index if index else je.onehot,
             lambda row, p: je.EnvState(row[0], row[1], row[2], jnp.zeros((), jnp.int32)),
             n_actions=3,
+            n_categories=self.mdp.n_states if index else 0,
         )
         return PPO(env, PPOConfig(**self.ppo))
 
@@ -83,6 +92,8 @@ class LabyrinthBackend:
 
         from vcrl.envs import jax_env as je
 
+        if self.observation == "index":
+            return jnp.arange(self.mdp.n_states, dtype=jnp.int32)
         st = np.asarray(self.mdp.states, dtype=np.int32)
         p = next(iter(self.env_params.values()))
         return je.onehot(je.EnvState(*(jnp.asarray(st[:, i]) for i in range(3)), jnp.zeros(len(st), jnp.int32)), p)
@@ -90,7 +101,7 @@ class LabyrinthBackend:
     def config(self) -> dict:
         from vcrl.learn.ppo import PPOConfig
 
-        return {"trainer": self.trainer, "ppo": asdict(PPOConfig(**self.ppo))}
+        return {"trainer": self.trainer, "observation": self.observation, "ppo": asdict(PPOConfig(**self.ppo))}
 
     def train(self, name: str, state, n_steps: int, seed: int):
         if self.trainer == "optimal":

@@ -35,7 +35,7 @@ import optax  # noqa: E402
 class FunctionalEnv(NamedTuple):
     """A pure environment: `reset(key, params) -> (state, obs)`, `step(key, state, action, params) -> out`
     with out.state, out.reward, out.terminated, out.truncated; `features(state, params)` is the
-    network input; `start(row, params)` builds the state that starts at a given start-state row
+    network input (or an integer index when `n_categories` > 0); `start(row, params)` builds the state that starts at a given start-state row
     (used to estimate success state by state).  `n_actions` > 0 for a discrete action space,
     else `action_dim` for a continuous one."""
 
@@ -47,6 +47,7 @@ class FunctionalEnv(NamedTuple):
     action_dim: int = 0
     action_low: float = -1.0
     action_high: float = 1.0
+    n_categories: int = 0  # > 0: features are integer indices in [0, n_categories) (one-hot inputs)
 
 
 @dataclass(frozen=True)
@@ -112,6 +113,23 @@ class NatureCNN(nn.Module):
         return nn.relu(_dense(512, math.sqrt(2))(x))
 
 
+class OneHotDense(nn.Module):
+    """Dense layer on the one-hot encoding of an integer input, computed as a row lookup.
+
+    The same function (and the same orthogonal initialisation) as nn.Dense on
+    one_hot(x, n_categories), without the matrix product.
+    """
+
+    features: int
+    n_categories: int
+
+    @nn.compact
+    def __call__(self, idx):
+        kernel = self.param("kernel", nn.initializers.orthogonal(math.sqrt(2)), (self.n_categories, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        return kernel[idx] + bias
+
+
 class ActorCritic(nn.Module):
     """Separate tanh MLPs for policy and value (SB3's MlpPolicy), or a shared CNN torso with linear heads.
 
@@ -123,17 +141,20 @@ class ActorCritic(nn.Module):
     hidden: tuple[int, ...]
     continuous: bool = False
     network: str = "mlp"
+    n_categories: int = 0  # > 0: x is an integer index, one-hot encoded by the first layer
 
     @nn.compact
     def __call__(self, x):
         if self.network == "cnn":
             pi = vf = NatureCNN()(x)
         else:
-            pi = vf = x.astype(jnp.float32)
-            for h in self.hidden:
-                pi = nn.tanh(_dense(h, math.sqrt(2))(pi))
-            for h in self.hidden:
-                vf = nn.tanh(_dense(h, math.sqrt(2))(vf))
+            pi = vf = x if self.n_categories else x.astype(jnp.float32)
+            for i, h in enumerate(self.hidden):
+                layer = OneHotDense(h, self.n_categories) if i == 0 and self.n_categories else _dense(h, math.sqrt(2))
+                pi = nn.tanh(layer(pi))
+            for i, h in enumerate(self.hidden):
+                layer = OneHotDense(h, self.n_categories) if i == 0 and self.n_categories else _dense(h, math.sqrt(2))
+                vf = nn.tanh(layer(vf))
         out = _dense(self.n_out, 0.01)(pi)
         value = _dense(1, 1.0)(vf)[..., 0]
         if self.continuous:
@@ -191,7 +212,7 @@ class PPO:
     def network(self) -> ActorCritic:
         c = self.config
         n_out = self.env.action_dim if self.continuous else self.env.n_actions
-        return ActorCritic(n_out, c.hidden, self.continuous, c.network)
+        return ActorCritic(n_out, c.hidden, self.continuous, c.network, self.env.n_categories)
 
     def optimizer(self) -> optax.GradientTransformation:
         c = self.config

@@ -1,0 +1,248 @@
+"""PPO training: vcrl's JAX PPO against Stable-Baselines3 PPO on the real MiniGrid environment, side by side.
+
+Both use the paper's settings (8 environments x 64 steps = 512 per rollout,
+minibatch 64, 10 epochs, lr 2.5e-4, gamma 0.99, GAE 0.95, clip 0.2, entropy
+0, value coefficient 0.5, MLP 2 x 64 tanh) and one-hot observations.
+
+(a) throughput on labyrinth subsystem c4 (the lava room): environment steps
+    per second, median of `--repeats` runs of `--steps` steps each, after the
+    compile (JAX) or a 512-step warm-up (SB3, DummyVecEnv of 8 LabyrinthEnv);
+(b) vcrl's compile time (first call of init and of the update, minus one
+    steady-state update);
+(c) peak resident memory (ru_maxrss) of each side, each in its own spawned
+    process that does nothing else;
+(d) learning: exact success (subtask_success on the policy's action table over
+    all 1600 states) after each checkpoint (25k, 50k and 200k steps), over
+    `--seeds` seeds, on a subsystem that learns.  c4 is almost never learned
+    within 300k steps by either trainer at T_c = 100.  The default is c2
+    (uniform-policy success 0.053), which both trainers learn from every seed
+    tried; c5 (uniform 0.020) is bimodal for both: a seed that sees almost no
+    success in its first ~100 episodes collapses to a deterministic policy that
+    never succeeds (vcrl: 2 of 8 seeds, SB3: 2 of 4, at 25k steps), so 3 seeds
+    cannot compare the two there.
+
+Every measurement runs in a fresh child process, one at a time; torch uses one
+thread.  Prints a markdown table.
+
+    python benchmarks/bench_ppo.py            # 10-20 minutes here, SB3 dominates
+    python benchmarks/bench_ppo.py --quick    # 2-4 minutes
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import multiprocessing as mp
+import os
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+# ---------------------------------------------------------------- children
+
+
+def _vcrl_setup(subsystem: str):
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import jax.numpy as jnp
+
+    from vcrl.envs import jax_env as je
+    from vcrl.envs.layout import load_layout
+    from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig
+
+    env = FunctionalEnv(je.reset, je.step, je.onehot,
+                        lambda row, p: je.EnvState(row[0], row[1], row[2], jnp.zeros((), jnp.int32)), n_actions=3)
+    layout = load_layout("labyrinth")
+    return PPO(env, PPOConfig()), je.make_params(layout, subsystem), layout
+
+
+def _vcrl_throughput(subsystem: str, steps: int, repeats: int, queue) -> None:
+    import jax
+
+    algo, params, _ = _vcrl_setup(subsystem)
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(algo.init(params, 0))
+    t_init = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(algo.train(state, params, 512))
+    t_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(algo.train(state, params, 512 * 20))
+    per_update = (time.perf_counter() - t0) / 20
+    rates = []
+    for r in range(repeats):
+        state = jax.block_until_ready(algo.init(params, 1 + r))
+        start = int(state.steps)
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(algo.train(state, params, steps))
+        rates.append((int(state.steps) - start) / (time.perf_counter() - t0))
+    queue.put({"rates": rates, "init_s": t_init, "compile_s": t_init + t_first - per_update, "rss_mb": _rss_mb()})
+
+
+def _sb3_setup():
+    import numpy as np
+
+    from vcrl.envs.layout import load_layout
+    from vcrl.envs.minigrid_env import LabyrinthEnv
+    from vcrl.envs.tabular import tabular_model
+    from vcrl.learn.sb3 import SB3Trainer
+
+    layout = load_layout("labyrinth")
+    trainer = SB3Trainer(lambda c: LabyrinthEnv(layout, c, observation="onehot"))  # paper PPO, 8 envs, 1 thread
+    mdp = tabular_model(layout)
+    w, h = layout.shape
+    st = np.array(mdp.states)
+    obs = np.zeros((len(st), w + h + 4), np.float32)
+    rows = np.arange(len(st))
+    obs[rows, st[:, 0]] = obs[rows, w + st[:, 1]] = obs[rows, w + h + st[:, 2]] = 1.0
+    return trainer, layout, mdp, obs
+
+
+def _sb3_throughput(subsystem: str, steps: int, repeats: int, queue) -> None:
+    trainer, *_ = _sb3_setup()
+    rates = []
+    for r in range(repeats):
+        state = trainer.train(subsystem, None, 512, seed=1 + r)  # warm-up: build, reset, one update
+        start = trainer.steps(state)
+        t0 = time.perf_counter()
+        state = trainer.train(subsystem, state, steps)
+        rates.append((trainer.steps(state) - start) / (time.perf_counter() - t0))
+    queue.put({"rates": rates, "rss_mb": _rss_mb()})
+
+
+def _vcrl_learning(subsystem: str, seeds: list[int], checkpoints: list[int], queue) -> None:
+    import jax.numpy as jnp
+    import numpy as np
+
+    from vcrl.envs import jax_env as je
+    from vcrl.envs.tabular import tabular_model
+    from vcrl.verify.exact import subtask_success
+
+    algo, params, layout = _vcrl_setup(subsystem)
+    mdp = tabular_model(layout)
+    st = np.array(mdp.states, dtype=np.int32)
+    feats = je.onehot(je.EnvState(jnp.asarray(st[:, 0]), jnp.asarray(st[:, 1]), jnp.asarray(st[:, 2]),
+                                  jnp.zeros(len(st), jnp.int32)), params)
+    c = layout.subsystem(subsystem)
+    out, t0 = {n: [] for n in checkpoints}, time.perf_counter()
+    for seed in seeds:
+        state = algo.init(params, seed)
+        for n in checkpoints:
+            state = algo.train(state, params, n - int(state.steps))
+            table = algo.action_probs(state.params, feats)
+            out[n].append(subtask_success(mdp, table, c.entry, c.exit, c.horizon).infimum)
+    queue.put({"success": out, "wall_s": time.perf_counter() - t0})
+
+
+def _sb3_learning(subsystem: str, seeds: list[int], checkpoints: list[int], queue) -> None:
+    from vcrl.verify.exact import subtask_success
+
+    trainer, layout, mdp, obs = _sb3_setup()
+    c = layout.subsystem(subsystem)
+    out, t0 = {n: [] for n in checkpoints}, time.perf_counter()
+    for seed in seeds:
+        state = None
+        for n in checkpoints:
+            state = trainer.train(subsystem, state, n - (trainer.steps(state) if state else 0), seed=seed)
+            table = trainer.action_probs(state, obs)
+            out[n].append(subtask_success(mdp, table, c.entry, c.exit, c.horizon).infimum)
+    queue.put({"success": out, "wall_s": time.perf_counter() - t0})
+
+
+def _run(target, *args):
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=target, args=(*args, queue))
+    proc.start()
+    result = queue.get()
+    proc.join()
+    if proc.exitcode != 0:
+        raise RuntimeError(f"{target.__name__} exited with {proc.exitcode}")
+    return result
+
+
+# ---------------------------------------------------------------- report
+
+
+def _mean_std(xs: list[float]) -> str:
+    sd = statistics.stdev(xs) if len(xs) > 1 else 0.0
+    return f"{statistics.mean(xs):.3f} ± {sd:.3f}"
+
+
+def _within_noise(a: list[float], b: list[float]) -> str:
+    """|mean difference| against 2 standard errors of the difference (seed-to-seed spread)."""
+    diff = statistics.mean(a) - statistics.mean(b)
+    var = lambda xs: statistics.variance(xs) if len(xs) > 1 else 0.0  # noqa: E731
+    se = math.sqrt(var(a) / len(a) + var(b) / len(b))
+    verdict = "within noise" if abs(diff) <= max(2 * se, 0.02) else "differs"
+    return f"{diff:+.3f} (2 SE {2 * se:.3f}: {verdict})"
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="1 repeat of 10k steps; 2 seeds, checkpoints 10k and 25k")
+    ap.add_argument("--subsystem", default="c4", help="throughput subsystem (c4, as the issue asks)")
+    ap.add_argument("--steps", type=int, default=50_000, help="steps per throughput repeat")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--learn-subsystem", default="c2")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--checkpoints", default="25000,50000,200000", help="comma-separated step counts")
+    ap.add_argument("--no-learning", action="store_true", help="skip (d)")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.steps, args.repeats, args.seeds, args.checkpoints = 10_000, 1, 2, "10000,25000"
+    checkpoints = sorted(int(x) for x in args.checkpoints.split(","))
+    seeds = list(range(args.seeds))
+
+    import platform
+
+    print(f"# PPO benchmark: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+          f"python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}", flush=True)
+    t_all = time.perf_counter()
+    jx = _run(_vcrl_throughput, args.subsystem, args.steps, args.repeats)
+    print(f"vcrl throughput: {[round(r) for r in jx['rates']]} steps/s", flush=True)
+    sb = _run(_sb3_throughput, args.subsystem, args.steps, args.repeats)
+    print(f"SB3 throughput: {[round(r) for r in sb['rates']]} steps/s", flush=True)
+    learn = None
+    if not args.no_learning:
+        lj = _run(_vcrl_learning, args.learn_subsystem, seeds, checkpoints)
+        print(f"vcrl learning ({lj['wall_s']:.0f} s): {lj['success']}", flush=True)
+        ls = _run(_sb3_learning, args.learn_subsystem, seeds, checkpoints)
+        print(f"SB3 learning ({ls['wall_s']:.0f} s): {ls['success']}", flush=True)
+        learn = (lj, ls)
+
+    rj, rs = statistics.median(jx["rates"]), statistics.median(sb["rates"])
+    ratio = rj / rs
+    print()
+    print("| measure | vcrl PPO (JAX) | SB3 PPO + MiniGrid | vcrl / SB3 |")
+    print("|---|---|---|---|")
+    print(f"| throughput on {args.subsystem}, steps/s (median of {args.repeats} x {args.steps:,}) "
+          f"| {rj:,.0f} | {rs:,.0f} | {ratio:.1f}x |")
+    print(f"| compile, s (init + first update) | {jx['compile_s']:.1f} | none | |")
+    print(f"| peak memory (ru_maxrss), MB | {jx['rss_mb']:.0f} | {sb['rss_mb']:.0f} | {jx['rss_mb'] / sb['rss_mb']:.2f} |")
+    if learn:
+        lj, ls = learn
+        for n in checkpoints:
+            a, b = lj["success"][n], ls["success"][n]
+            print(f"| exact success of {args.learn_subsystem} after {n:,} steps ({len(seeds)} seeds; seeds > 0.5) "
+                  f"| {_mean_std(a)} ({sum(x > 0.5 for x in a)}/{len(a)}) "
+                  f"| {_mean_std(b)} ({sum(x > 0.5 for x in b)}/{len(b)}) | {_within_noise(a, b)} |")
+        print(f"| learning wall time, s ({len(seeds)} seeds x {checkpoints[-1]:,} steps) "
+              f"| {lj['wall_s']:.0f} | {ls['wall_s']:.0f} | {ls['wall_s'] / lj['wall_s']:.1f}x faster |")
+    print()
+    goal = "met" if ratio >= 25 else "NOT met"
+    print(f"Goal of at least 25x SB3's throughput: {goal} ({ratio:.1f}x). Total benchmark time "
+          f"{time.perf_counter() - t_all:.0f} s; load average at the end {os.getloadavg()[0]:.1f} "
+          f"(other jobs on this machine slow both sides).")
+
+
+if __name__ == "__main__":
+    main()

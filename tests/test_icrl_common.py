@@ -1,0 +1,302 @@
+"""Shared helpers for the ICRL tests (no tests here): running `vcrl`, reading run directories, invariants.
+
+The invariants below are checked from the run directory's files alone, with
+independent arithmetic where the layout allows it: on the two layouts used
+here every route is a chain of single-state entry and exit sets, so the HLM's
+reach probability of a route is the product of its subsystems' values, and
+the exact composite success of a route is the product of their exact sigma.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import subprocess
+import sys
+from contextlib import redirect_stderr, redirect_stdout
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parent.parent
+DATA = REPO / "tests" / "data"
+TWO_ROOMS = DATA / "two-rooms.yaml"
+LABYRINTH = REPO / "vcrl" / "envs" / "layouts" / "labyrinth.yaml"
+
+# Routes from the initial state to the goal (the c6/c7 cycle of the labyrinth never reaches it).
+ROUTES = {
+    "two-rooms": (("a", "b"), ("c", "d")),
+    "labyrinth": (("c0", "c4", "c5", "c9"), ("c1", "c3", "c8", "c10", "c11")),
+    "labyrinth-left": (("c0", "c4", "c5", "c9"),),
+}
+
+SUMMARY_KEYS = {
+    "status", "seed", "iterations", "total_steps", "estimation_steps", "wall_time_s", "delta", "path",
+    "predicted_success", "guaranteed_success", "confidence", "empirical_success", "exact_success", "subsystems",
+}
+SUBSYSTEM_KEYS = {"requirement", "estimate", "lower_bound", "steps", "capped"}
+TIME_KEYS = {"wall_time_s", "train_steps_per_s", "elapsed_s", "created"}
+TOL = 1e-9
+
+
+# ---------------------------------------------------------------- running vcrl
+
+
+def cli_env(extra: dict | None = None) -> dict:
+    env = dict(os.environ)
+    env.setdefault("JAX_PLATFORMS", "cpu")
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    env["COLUMNS"] = "200"  # rich wraps progress lines at 80 columns otherwise
+    env.update(extra or {})
+    return env
+
+
+def vcrl_cmd(*args) -> list[str]:
+    return [sys.executable, "-m", "vcrl.cli", *map(str, args)]
+
+
+def run_vcrl(*args, env: dict | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+    """`vcrl ARGS` in a subprocess (real stdout, stderr and exit status)."""
+    return subprocess.run(vcrl_cmd(*args), capture_output=True, text=True, cwd=REPO, env=cli_env(env), timeout=timeout)
+
+
+def main_inprocess(*args) -> tuple[int, str, str]:
+    """`vcrl ARGS` in this process through `vcrl.cli.main`: (exit status, stdout, stderr).
+
+    An exception escaping `main` (a traceback in a real run) propagates and fails the test.
+    """
+    from vcrl.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with redirect_stdout(out), redirect_stderr(err):
+        rc = main([str(a) for a in args])
+    return rc, out.getvalue(), err.getvalue()
+
+
+def write_yaml(path: Path, data) -> Path:
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def layout_variant(tmp: Path, base: Path, name: str, **changes) -> Path:
+    """A copy of a layout file with top-level fields replaced; `keep` filters the subsystems by name."""
+    data = yaml.safe_load(base.read_text())
+    keep = changes.pop("keep", None)
+    if keep is not None:
+        data["subsystems"] = [s for s in data["subsystems"] if s["name"] in keep]
+    data.update(changes)
+    data["name"] = name
+    return write_yaml(tmp / f"{name}.yaml", data)
+
+
+# ---------------------------------------------------------------- reading a run
+
+
+def read_summary(run: Path) -> dict:
+    return json.loads((run / "summary.json").read_text())
+
+
+def read_iterations(run: Path) -> list[dict]:
+    text = (run / "iterations.jsonl").read_text()
+    assert text == "" or text.endswith("\n"), "iterations.jsonl ends in the middle of a line"
+    return [json.loads(line) for line in text.splitlines()]
+
+
+def strip_times(obj):
+    """The object without wall-clock fields (wall times, steps/s, creation stamps)."""
+    if isinstance(obj, dict):
+        return {k: strip_times(v) for k, v in obj.items() if k not in TIME_KEYS}
+    if isinstance(obj, list):
+        return [strip_times(v) for v in obj]
+    return obj
+
+
+def policy_arrays(run: Path) -> dict[str, dict[str, np.ndarray]]:
+    """Every policy file of a run: name -> {leaf name -> array} (metadata left out)."""
+    out = {}
+    for f in sorted((run / "policies").glob("*.npz")):
+        with np.load(f) as z:
+            out[f.name] = {k: z[k] for k in z.files if k != "__meta__"}
+    return out
+
+
+def assert_same_policies(a: Path, b: Path) -> None:
+    pa, pb = policy_arrays(a), policy_arrays(b)
+    assert sorted(pa) == sorted(pb)
+    for name in pa:
+        assert sorted(pa[name]) == sorted(pb[name]), name
+        for leaf in pa[name]:
+            np.testing.assert_array_equal(pa[name][leaf], pb[name][leaf], err_msg=f"{name}:{leaf}")
+
+
+def assert_same_run(a: Path, b: Path) -> None:
+    """Two run directories ended identically: summary, every iteration line, checkpoint, policies (times aside)."""
+    sa, sb = read_summary(a), read_summary(b)
+    assert strip_times(sa) == strip_times(sb)
+    ia, ib = read_iterations(a), read_iterations(b)
+    assert len(ia) == len(ib)
+    for la, lb in zip(ia, ib):
+        assert strip_times(la) == strip_times(lb), f"iteration {la['iteration']} differs"
+    state_a = json.loads((a / "state.json").read_text())
+    state_b = json.loads((b / "state.json").read_text())
+    assert strip_times(state_a) == strip_times(state_b)
+    assert_same_policies(a, b)
+
+
+# ---------------------------------------------------------------- invariants
+
+
+def route_value(route, values: dict) -> float:
+    return math.prod(values[n] for n in route)
+
+
+def certified(sub: dict, capability_bounds: bool) -> float:
+    """The value the loop plans with: the certified lower bound, clipped by the capability bound sigma*."""
+    cap = sub.get("optimal")
+    return min(sub["lower_bound"], cap) if capability_bounds and cap is not None else sub["lower_bound"]
+
+
+def check_summary_form(s: dict, names: list[str]) -> None:
+    assert SUMMARY_KEYS <= set(s), SUMMARY_KEYS - set(s)
+    assert s["status"] in ("satisfied", "infeasible", "budget_exhausted")
+    assert isinstance(s["reason"], str) and s["reason"]
+    for k in ("seed", "iterations", "total_steps", "estimation_steps"):
+        assert isinstance(s[k], int) and not isinstance(s[k], bool) and s[k] >= 0, k
+    assert isinstance(s["wall_time_s"], float) and s["wall_time_s"] >= 0
+    assert 0.0 <= s["delta"] <= 1.0
+    assert isinstance(s["path"], list) and all(isinstance(n, str) and n in names for n in s["path"])
+    for k in ("predicted_success", "guaranteed_success"):
+        assert 0.0 <= s[k] <= 1.0 + TOL, k
+    emp = s["empirical_success"]
+    assert set(emp) >= {"mean", "lower", "upper", "rollouts"}
+    assert 0.0 <= emp["lower"] <= emp["mean"] <= emp["upper"] <= 1.0
+    assert isinstance(emp["rollouts"], int) and emp["rollouts"] > 0
+    assert list(s["subsystems"]) == names
+    for n, sub in s["subsystems"].items():
+        assert SUBSYSTEM_KEYS <= set(sub), (n, SUBSYSTEM_KEYS - set(sub))
+        assert isinstance(sub["capped"], bool)
+        assert isinstance(sub["steps"], int) and sub["steps"] >= 0
+        assert 0.0 <= sub["estimate"] <= 1.0 and 0.0 <= sub["lower_bound"] <= 1.0
+
+
+def check_run(run: Path, *, routes, n_train: int, n_max: int, budget: int | None = None, rollouts: int,
+              capability_bounds: bool = True, exact: bool = True) -> tuple[dict, list[dict]]:
+    """Every invariant of a finished run directory; returns (summary, iteration lines)."""
+    s = read_summary(run)
+    config = yaml.safe_load((run / "config.yaml").read_text())
+    names = [c["name"] for c in yaml.safe_load(config["layout"]["text"])["subsystems"]]
+    check_summary_form(s, names)
+    lines = read_iterations(run)
+    state = json.loads((run / "state.json").read_text())
+    assert state["status"] == s["status"] and state["iteration"] == s["iterations"]
+    assert strip_times(state["history"]) == strip_times(lines)
+    budget = budget if budget is not None else 12 * n_max
+    delta = s["delta"]
+
+    if s["iterations"] == 0:  # ended before any training: one record of the plan, iteration 0
+        assert len(lines) == 1 and lines[0]["iteration"] == 0 and lines[0]["trained"] is None
+        assert s["total_steps"] == 0
+    else:
+        assert [r["iteration"] for r in lines] == list(range(1, s["iterations"] + 1))
+    if exact:
+        assert s["confidence"] is None
+    else:
+        assert s["confidence"] == config["loop"]["confidence"]
+
+    prev = {n: {"lower_bound": 0.0, "capped": False, "steps": 0, "optimal": s["subsystems"][n].get("optimal")} for n in names}
+    total = 0
+    for r in lines:
+        subs = r["subsystems"]
+        assert list(subs) == names
+        # Theorem 1: the exact composite success is at least the guaranteed success, on every line
+        if exact:
+            assert r["exact_success"] is not None
+            assert r["exact_success"] >= r["guaranteed_success"] - TOL, r["iteration"]
+        # the guarantee is the HLM value of certified values, the prediction that of point estimates
+        cert = {n: certified(subs[n], capability_bounds) for n in names}
+        assert r["guaranteed_success"] == _approx(max(route_value(rt, cert) for rt in routes)), r["iteration"]
+        point = {n: subs[n]["estimate"] for n in names}
+        assert r["predicted_success"] == _approx(max(route_value(rt, point) for rt in routes)), r["iteration"]
+        assert tuple(r["route"]) in routes or r["guaranteed_success"] == 0.0
+        if exact and all(subs[n]["exact"] is not None for n in r["route"]) and r["route"]:
+            assert r["exact_success"] == _approx(route_value(r["route"], {n: subs[n]["exact"] for n in r["route"]}))
+        emp = r["empirical_success"]
+        assert emp["rollouts"] == rollouts and 0.0 <= emp["lower"] <= emp["mean"] <= emp["upper"] <= 1.0
+        if r["trained"] is None:
+            continue
+        # requirements respect the bounds: p_c >= certified value, p_c <= value of capped ones, p_c <= sigma*
+        req = r["requirements"]
+        for n in names:
+            lo = certified(prev[n], capability_bounds)
+            assert req[n] >= lo - TOL, (r["iteration"], n)
+            if prev[n]["capped"]:
+                assert req[n] <= lo + TOL, (r["iteration"], n)
+            if capability_bounds and prev[n]["optimal"] is not None:
+                assert req[n] <= prev[n]["optimal"] + TOL, (r["iteration"], n)
+        # the subsystem trained is an uncapped one with the largest gap (ties: the first in layout order)
+        t = r["trained"]
+        assert not prev[t]["capped"], f"capped subsystem {t} trained again at iteration {r['iteration']}"
+        gaps = {n: req[n] - certified(prev[n], capability_bounds) for n in names if not prev[n]["capped"]}
+        assert t == max(gaps, key=lambda n: (gaps[n], -names.index(n))), (r["iteration"], gaps)
+        assert gaps[t] > 1e-12
+        # steps: the trained subsystem gained exactly steps_trained, nobody else changed
+        assert 0 < r["steps_trained"] <= n_train
+        assert subs[t]["steps"] == prev[t]["steps"] + r["steps_trained"]
+        for n in names:
+            if n != t:
+                assert subs[n]["steps"] == prev[n]["steps"] and subs[n]["lower_bound"] == prev[n]["lower_bound"]
+            assert subs[n]["steps"] <= n_max + n_train, n
+            assert subs[n]["capped"] == (subs[n]["steps"] >= n_max), n
+        total += r["steps_trained"]
+        assert r["total_steps"] == total <= budget
+        if exact:
+            assert subs[t]["lower_bound"] == subs[t]["exact"]
+        prev = subs
+    assert s["total_steps"] == total <= budget
+    # the summary repeats the last line
+    last = lines[-1]
+    for k in ("guaranteed_success", "predicted_success", "empirical_success", "exact_success"):
+        assert s[k] == last[k], k
+    assert s["path"] == last["route"]
+    for n in names:
+        for k in ("estimate", "lower_bound", "steps", "capped"):
+            assert s["subsystems"][n][k] == last["subsystems"][n][k], (n, k)
+        assert s["subsystems"][n]["requirement"] == last["requirements"][n]
+    if s["status"] == "satisfied":
+        assert s["guaranteed_success"] >= 1 - delta - TOL
+        assert s["exact_success"] is None or s["exact_success"] >= 1 - delta - TOL
+    else:
+        assert s["guaranteed_success"] < 1 - delta + TOL
+    if s["status"] == "budget_exhausted":
+        assert s["total_steps"] == budget  # spent to the last step, not beyond
+    # checkpoints: one policy file per trained subsystem, named by its steps
+    files = sorted(f.name for f in (run / "policies").glob("*.npz"))
+    assert files == sorted(f"{n}-{s['subsystems'][n]['steps']:010d}.npz" for n in names if s["subsystems"][n]["steps"] > 0)
+    return s, lines
+
+
+def _approx(x: float):
+    """Equal within TOL: the same products, multiplied in another order."""
+    return pytest.approx(x, abs=TOL)
+
+
+# ---------------------------------------------------------------- PPO runs in subprocesses
+
+
+@pytest.fixture(scope="session")
+def jax_cache(tmp_path_factory) -> dict:
+    """Environment for `vcrl` subprocesses sharing one JAX compilation cache for this test session.
+
+    PPO compiles for 10-30 s per process on two cores; with the cache only the
+    first process of the session pays (the cache changes no result: the same
+    executables are loaded instead of rebuilt).
+    """
+    return {
+        "JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("jax-cache")),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+    }

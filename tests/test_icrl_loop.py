@@ -1,0 +1,204 @@
+"""The ICRL loop end to end with the `optimal` trainer (value iteration, no compile): real runs, no mocks.
+
+Covers the loop's logic on the labyrinth and on small layout files: every
+invariant of iterations.jsonl (selection rule, caps, steps, budget, Theorem 1),
+same seed same run, budget_exhausted, infeasible with its reason (from the
+start under capability bounds, and after capping without them), and resuming
+after SIGKILL at random moments.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import signal
+import subprocess
+import time
+
+import pytest
+from test_icrl_common import (
+    DATA,
+    LABYRINTH,
+    REPO,
+    ROUTES,
+    TWO_ROOMS,
+    assert_same_run,
+    check_run,
+    cli_env,
+    layout_variant,
+    main_inprocess,
+    read_iterations,
+    read_summary,
+    run_vcrl,
+    strip_times,
+    vcrl_cmd,
+    write_yaml,
+)
+
+LEFT, RIGHT = ROUTES["labyrinth"]
+
+
+def run_optimal(tmp_path, layout, name, *extra, config: dict | None = None) -> tuple[dict, object]:
+    """`vcrl run LAYOUT --trainer optimal --json --no-report` in this process; (summary, run dir)."""
+    out = tmp_path / name
+    args = ["run", layout, "--trainer", "optimal", "--out", out, "--json", "--no-report", *extra]
+    if config is not None:
+        args += ["--config", write_yaml(tmp_path / f"{name}-config.yaml", config)]
+    rc, stdout, stderr = main_inprocess(*args)
+    assert rc == 0, stderr
+    summary = json.loads(stdout)
+    assert summary == read_summary(out)
+    return summary, out
+
+
+@pytest.fixture(scope="module")
+def labyrinth_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("lab-optimal")
+    return run_optimal(tmp, "labyrinth", "seed0")
+
+
+# ---------------------------------------------------------------- the labyrinth, paper settings
+
+
+def test_labyrinth_optimal_invariants(labyrinth_run):
+    s, run = labyrinth_run
+    s, lines = check_run(run, routes=ROUTES["labyrinth"], n_train=50_000, n_max=500_000, rollouts=300)
+    assert s["status"] == "satisfied" and s["seed"] == 0 and s["delta"] == 0.05
+    assert s["confidence"] is None  # exact estimator: the guarantee is exact
+    # the first plan is the left route; the oracle's c4 policy stays below its requirement until capped,
+    # then the plan switches to the right route (the paper's refinement, for another reason than PPO's)
+    assert lines[0]["route"] == list(LEFT) or lines[0]["planned_route"] == list(LEFT)
+    assert s["path"] == list(RIGHT)
+    assert s["subsystems"]["c4"]["capped"] and s["subsystems"]["c4"]["steps"] == 500_000
+    assert [r["trained"] for r in lines].count("c4") == 10
+    assert s["guaranteed_success"] >= 0.95 and s["exact_success"] >= s["guaranteed_success"] - 1e-9
+    # capability bounds are sigma* from value iteration (measured independently: c0 0.9973, c4 0.9877, c5 0.9939)
+    opt = {n: v["optimal"] for n, v in s["subsystems"].items()}
+    assert opt["c0"] == pytest.approx(0.9973, abs=1e-4)
+    assert opt["c4"] == pytest.approx(0.9877, abs=1e-4)
+    assert opt["c5"] == pytest.approx(0.9939, abs=1e-4)
+    for n in ("c1", "c2", "c3", "c6", "c7", "c8", "c9", "c10", "c11"):
+        assert opt[n] == pytest.approx(1.0, abs=1e-6), n
+    for n, v in s["subsystems"].items():
+        if v["exact"] is not None:
+            assert v["exact"] <= v["optimal"] + 1e-9, n  # no policy beats sigma*
+            assert v["optimality_ratio"] == pytest.approx(v["exact"] / v["optimal"])
+    # untrained subsystems off the route were never trained
+    assert {n for n, v in s["subsystems"].items() if v["steps"] == 0} == {"c2", "c6", "c7"}
+
+
+def test_same_seed_same_run_and_other_seed(labyrinth_run, tmp_path):
+    s0, run0 = labyrinth_run
+    again, run_again = run_optimal(tmp_path, "labyrinth", "seed0-again")
+    assert strip_times(again) == strip_times(s0)
+    assert_same_run(run0, run_again)
+    s1, _ = run_optimal(tmp_path, "labyrinth", "seed1", "--seed", "1")
+    assert s1["seed"] == 1
+    # the oracle's training ignores the seed; the rollouts of the estimates do not
+    assert [v["estimate"] for v in s1["subsystems"].values()] != [v["estimate"] for v in s0["subsystems"].values()]
+
+
+# ---------------------------------------------------------------- budget
+
+
+@pytest.mark.parametrize(("budget", "last_chunk", "iterations"), [(120_000, 20_000, 3), (30_000, 30_000, 1)])
+def test_budget_exhausted(tmp_path, budget, last_chunk, iterations):
+    s, run = run_optimal(tmp_path, "labyrinth", "budget", config={"loop": {"budget": budget}})
+    s, lines = check_run(run, routes=ROUTES["labyrinth"], n_train=50_000, n_max=500_000, budget=budget, rollouts=300)
+    assert s["status"] == "budget_exhausted"
+    assert str(budget) in s["reason"]
+    assert s["total_steps"] == budget and s["iterations"] == iterations
+    assert lines[-1]["steps_trained"] == last_chunk  # the last chunk is cut to what the budget leaves
+
+
+# ---------------------------------------------------------------- infeasible
+
+
+def test_infeasible_from_the_start_tight_horizons(tmp_path):
+    """Horizons too short for the slip: sigma* caps forbid 1 - delta on both routes, nothing is trained."""
+    s, run = run_optimal(tmp_path, DATA / "two-rooms-tight.yaml", "tight")
+    s, lines = check_run(run, routes=ROUTES["two-rooms"], n_train=50_000, n_max=500_000, rollouts=300)
+    assert s["status"] == "infeasible" and s["iterations"] == 0 and s["total_steps"] == 0
+    reason = s["reason"]
+    assert "a-b at most" in reason and "c-d at most" in reason
+    assert reason.startswith("the upper bounds allow at most 0.53464")
+    # the blocking subsystems of each route are named
+    assert "a-b at most 0.53464" in reason and "c-d at most 0.48163" in reason
+    assert "(capped by a, b)" in reason and "(capped by c, d)" in reason
+    opt = {n: v["optimal"] for n, v in s["subsystems"].items()}
+    assert opt["a"] * opt["b"] == pytest.approx(0.53464, abs=1e-5) and opt["c"] * opt["d"] == pytest.approx(0.48163, abs=1e-5)
+    assert all(v["requirement"] is None for v in s["subsystems"].values())
+    assert not list((run / "policies").glob("*.npz"))
+
+
+def test_infeasible_tiny_delta_names_blocking_subsystems(tmp_path):
+    """delta = 1e-6 on the small layout: both routes' sigma* products fall short."""
+    s, run = run_optimal(tmp_path, TWO_ROOMS, "tiny-delta", "--delta", "1e-6")
+    check_run(run, routes=ROUTES["two-rooms"], n_train=50_000, n_max=500_000, rollouts=300)
+    assert s["status"] == "infeasible" and s["total_steps"] == 0 and s["delta"] == 1e-6
+    assert "< 0.999999" in s["reason"] and "(capped by " in s["reason"]
+
+
+@pytest.mark.parametrize("bounds", [True, False])
+def test_infeasible_left_route_with_and_without_capability_bounds(tmp_path, bounds):
+    """The labyrinth's left route alone with delta = 0.01: sigma* allows at most about 0.979 < 0.99.
+
+    With capability bounds ICRL knows it at once and trains nothing; without them it
+    asks for the impossible, trains the route's subsystems until they are capped
+    (N_max), and only then ends infeasible, naming the capped subsystems.
+    """
+    lay = layout_variant(tmp_path, LABYRINTH, "labyrinth-left", keep=LEFT)
+    loop = {"n_train": 50_000, "n_max": 100_000, "capability_bounds": bounds, "rollouts": 100, "estimate_rollouts": 100}
+    s, run = run_optimal(tmp_path, lay, "left", "--delta", "0.01", config={"loop": loop})
+    s, lines = check_run(run, routes=ROUTES["labyrinth-left"], n_train=50_000, n_max=100_000, rollouts=100,
+                         capability_bounds=bounds)
+    assert s["status"] == "infeasible"
+    assert "c0-c4-c5-c9 at most" in s["reason"]
+    if bounds:
+        assert s["iterations"] == 0 and s["total_steps"] == 0
+        assert "capped by c0, c4, c5" in s["reason"]  # c9's sigma* is 1
+    else:
+        assert s["iterations"] > 0
+        capped = [n for n, v in s["subsystems"].items() if v["capped"]]
+        assert capped and all(s["subsystems"][n]["steps"] == 100_000 for n in capped)
+        assert f"capped by {', '.join(capped)}" in s["reason"]
+        assert all(v["optimal"] is None for v in s["subsystems"].values())
+
+
+# ---------------------------------------------------------------- resume after SIGKILL at random moments
+
+
+def test_resume_after_random_sigkills_equals_uninterrupted(labyrinth_run, tmp_path):
+    _, reference = labyrinth_run
+    out = tmp_path / "killed"
+    rng = random.Random(20240605)
+    env = cli_env()
+    kills = 0
+    args = ["run", "labyrinth", "--trainer", "optimal", "--out", out, "--no-report"]
+    for attempt in range(3):
+        proc = subprocess.Popen(vcrl_cmd(*args), cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        # wait until the run directory exists (after imports), then kill at a random moment of the loop
+        deadline = time.monotonic() + 60
+        while not (out / "config.yaml").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(rng.uniform(0.0, 2.0))
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        proc.wait(timeout=60)
+        err = proc.stderr.read().decode()
+        proc.stderr.close()
+        assert proc.returncode in (0, -signal.SIGKILL), err
+        # whatever the moment, the directory holds a consistent last complete iteration
+        if (out / "state.json").exists():
+            state = json.loads((out / "state.json").read_text())
+            lines = read_iterations(out)
+            assert len(lines) in (state["iteration"], state["iteration"] - 1)
+            assert [r["iteration"] for r in lines] == list(range(1, len(lines) + 1))
+        args = ["run", "--resume", out, "--no-report"]
+        if proc.returncode == 0:
+            break
+    r = run_vcrl(*args)
+    assert r.returncode == 0, r.stderr
+    assert kills >= 1
+    assert_same_run(reference, out)
