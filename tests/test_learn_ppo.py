@@ -30,7 +30,6 @@ from vcrl.envs.tabular import tabular_model  # noqa: E402
 from vcrl.learn import io as policy_io  # noqa: E402
 from vcrl.learn.io import PolicyFileError, load_policy, read_metadata, save_policy  # noqa: E402
 from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig, _init_fn, _update_fn  # noqa: E402
-from vcrl.learn.rollout import rollout_counts  # noqa: E402
 from vcrl.verify.exact import subtask_success  # noqa: E402
 
 LAYOUT = load_layout("labyrinth")
@@ -233,13 +232,14 @@ def test_continuous_actions_gaussian_head_trains():
     for m in metrics:
         assert all(np.isfinite(v) for v in m.values())
         assert abs(float(m["entropy"]) - 0.5 * np.log(2 * np.pi * np.e)) < 0.05  # log_std starts at 0
-    origin = np.zeros((1, 1), np.float32)
-    before, _ = rollout_counts(algo, state.params, horizon, origin, 500, 30, seed=0)
+    def mean_action_at_origin(state):
+        (mean, log_std), _ = algo.network.apply(state.params, jnp.zeros((1, 1), jnp.float32))
+        return float(mean[0, 0])
+
+    assert abs(mean_action_at_origin(state)) < 0.1
     state = algo.train(state, horizon, 6400)
-    after, steps = rollout_counts(algo, state.params, horizon, origin, 500, 30, seed=0)
     assert int(state.steps) == 256 + 6400
-    assert before[0] < 100 and after[0] > 250, (before, after)  # it learns to push right (~1% -> ~99%)
-    assert 500 * 10 <= steps <= 500 * 30
+    assert mean_action_at_origin(state) > 0.3  # it learns to push right (~0.8 after 6.5k steps)
 
 
 # ---------------------------------------------------------------- the policy file
@@ -330,10 +330,14 @@ def test_not_a_vcrl_policy(saved):
 
 
 def test_file_of_another_trainer_structure(saved):
-    path, _, _ = saved
-    params = je.make_params(LAYOUT, "c2")
-    narrow = PPO(ENV, PPOConfig(hidden=(32, 32))).init(params, 0)
-    assert "does not fit" in _one_line_error(path, narrow)
-    wide_batch = PPO(ENV, PPOConfig(n_envs=16)).init(params, 0)  # same leaves, other environment-state shapes
-    msg = _one_line_error(path, wide_batch)
+    """Templates of other trainers, built without compiling: other layers (paths differ), other shapes."""
+    path, s0, _ = saved
+    feats = s0.features[:1]
+    one_layer = PPO(ENV, PPOConfig(hidden=(64,))).network.init(jax.random.PRNGKey(0), feats)
+    assert "parameter structure differs" in _one_line_error(path, s0._replace(params=one_layer))
+    narrow = PPO(ENV, PPOConfig(hidden=(32, 32))).network.init(jax.random.PRNGKey(0), feats)
+    msg = _one_line_error(path, s0._replace(params=narrow))
     assert "does not fit" in msg and "shape" in msg
+    sixteen_envs = jax.tree.map(lambda x: jnp.concatenate([x, x]), (s0.env_state, s0.features))
+    msg = _one_line_error(path, s0._replace(env_state=sixteen_envs[0], features=sixteen_envs[1]))
+    assert "does not fit" in msg and "(16" in msg

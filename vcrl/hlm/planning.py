@@ -117,7 +117,15 @@ class ShortestPathGraph:
         n = hlm.n_states
         pair = self.src * n + self.dst
         self.starts = np.flatnonzero(np.r_[True, pair[1:] != pair[:-1]]) if len(pair) else np.zeros(0, np.int64)
-        self.group_of = {(int(a), int(b)): g for g, (a, b) in enumerate(zip(self.src[self.starts], self.dst[self.starts]))}
+        gs, gt = self.src[self.starts], self.dst[self.starts]
+        self.group_of = {(int(a), int(b)): g for g, (a, b) in enumerate(zip(gs, gt))}
+        self.group = np.repeat(np.arange(len(self.starts)), np.diff(np.r_[self.starts, len(self.ks)]))
+        # CSR structure of the class graph, both orientations, built once: each query only fills in weights
+        # (csgraph treats an infinite weight as a missing edge).
+        self.csr = {}
+        for reverse, (rows, cols) in ((True, (gt, gs)), (False, (gs, gt))):
+            m = sp.csr_matrix((np.arange(1, len(gs) + 1, dtype=np.float64), (rows, cols)), shape=(n, n))
+            self.csr[reverse] = (m.indices, m.indptr, m.data.astype(np.int64) - 1)
 
     def query(self, weights: np.ndarray, reverse: bool = True):
         """Distances to the goal (reverse=True) or from the initial class, predecessors, and a lookup
@@ -132,19 +140,16 @@ class ShortestPathGraph:
             dist[self.hlm.goal if reverse else self.hlm.initial] = 0.0
             return dist, np.full(n, -9999), None
         mins = np.minimum.reduceat(w, self.starts)
-        # index of the lightest (first, by subsystem order) edge of each parallel group
-        group = np.repeat(np.arange(len(self.starts)), np.diff(np.r_[self.starts, len(w)]))
-        is_min = np.flatnonzero(w == mins[group])
-        first = np.full(len(self.starts), len(w))
-        np.minimum.at(first, group[is_min], is_min)
-        keep = np.isfinite(mins)
-        s, t = self.src[self.starts][keep], self.dst[self.starts][keep]
 
         def best(a: int, b: int) -> int:
-            return int(self.ks[first[self.group_of[(a, b)]]])
+            """The lightest subsystem from class a to class b (the first, by subsystem order, among ties)."""
+            g = self.group_of[(a, b)]
+            lo = self.starts[g]
+            hi = self.starts[g + 1] if g + 1 < len(self.starts) else len(w)
+            return int(self.ks[lo + int(np.argmax(w[lo:hi] == mins[g]))])
 
-        rows, cols = (t, s) if reverse else (s, t)
-        g = sp.csr_matrix((mins[keep], (rows, cols)), shape=(n, n))
+        indices, indptr, perm = self.csr[reverse]
+        g = sp.csr_matrix((mins[perm], indices, indptr), shape=(n, n))
         origin = self.hlm.goal if reverse else self.hlm.initial
         dist, pred = dijkstra(g, directed=True, indices=origin, return_predecessors=True)
         return dist, pred, best

@@ -150,7 +150,8 @@ class ExactSolver:
         """
         import heapq
 
-        lams = np.unique(np.concatenate([lam_star * np.exp(np.linspace(-3.0, 3.0, 25)), np.linspace(0.05, 1.0, 20)]))
+        # dense near lambda*, where the near-optimal paths' own multipliers lie, plus a coarse sweep of (0, 1]
+        lams = np.unique(np.concatenate([lam_star * np.exp(np.r_[np.linspace(-1.0, 1.0, 13), -3, -2, 2, 3]), np.linspace(0.1, 1.0, 6)]))
         weights = np.stack([lagrangian_weights(lam, lower, upper)[0] for lam in lams])  # (K, n_subsystems)
         to_goal = np.stack([graph.query(w, reverse=True)[0] for w in weights])  # (K, n_states)
         base = lams * log_target
@@ -260,7 +261,7 @@ class ExactSolver:
             if logp >= log_target or hi > 1e12:
                 break
             lo, hi = hi, hi * 2
-        while bisections < self.max_bisections and best[0] - lower_bound > self.tol and hi - lo > 1e-15 * hi:
+        while bisections < self.max_bisections and best[0] - lower_bound > self.tol and hi - lo > 1e-10 * hi:
             mid = 0.5 * (lo + hi)
             h, ks, logp = dual(mid)
             bisections += 1
