@@ -2,7 +2,14 @@
 
 Both use the paper's settings (8 environments x 64 steps = 512 per rollout,
 minibatch 64, 10 epochs, lr 2.5e-4, gamma 0.99, GAE 0.95, clip 0.2, entropy
-0, value coefficient 0.5, MLP 2 x 64 tanh) and one-hot observations.
+0, value coefficient 0.5, MLP 2 x 64 tanh) and the same network input
+(`--observation`):
+- `index` (default, the labyrinth backend's): the one-hot of the tabular
+  state.  vcrl computes the first layer as a row lookup (`n_categories`);
+  SB3 gets LabyrinthEnv(observation="index"), a Discrete(1600) space that it
+  one-hot encodes before its MLP.  The same function on both sides.
+- `xyd`: one-hot x, y and d concatenated (44 floats), LabyrinthEnv
+  observation "onehot".
 
 (a) throughput on labyrinth subsystem c4 (the lava room): environment steps
     per second, median of `--repeats` runs of `--steps` steps each, after the
@@ -14,12 +21,11 @@ minibatch 64, 10 epochs, lr 2.5e-4, gamma 0.99, GAE 0.95, clip 0.2, entropy
 (d) learning: exact success (subtask_success on the policy's action table over
     all 1600 states) after each checkpoint (25k, 50k and 200k steps), over
     `--seeds` seeds, on a subsystem that learns.  c4 is almost never learned
-    within 300k steps by either trainer at T_c = 100.  The default is c2
-    (uniform-policy success 0.053), which both trainers learn from every seed
-    tried; c5 (uniform 0.020) is bimodal for both: a seed that sees almost no
-    success in its first ~100 episodes collapses to a deterministic policy that
-    never succeeds (vcrl: 2 of 8 seeds, SB3: 2 of 4, at 25k steps), so 3 seeds
-    cannot compare the two there.
+    within 300k steps by either trainer at T_c = 100; the default is c5
+    (uniform-policy success 0.020).  With `--observation xyd`, c5 is bimodal
+    for both trainers (a seed that sees almost no success in its first ~100
+    episodes collapses to a policy that never succeeds: vcrl 2 of 8 seeds,
+    SB3 2 of 4, at 25k steps), so compare on c2 there (`--learn-subsystem c2`).
 
 Every measurement runs in a fresh child process, one at a time; torch uses one
 thread.  Prints a markdown table.
@@ -50,24 +56,35 @@ def _rss_mb() -> float:
 # ---------------------------------------------------------------- children
 
 
-def _vcrl_setup(subsystem: str):
+def _vcrl_setup(subsystem: str, observation: str):
+    """vcrl's PPO on the JAX environment, built as the labyrinth backend builds it."""
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     import jax.numpy as jnp
 
     from vcrl.envs import jax_env as je
     from vcrl.envs.layout import load_layout
+    from vcrl.envs.tabular import tabular_model
     from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig
 
-    env = FunctionalEnv(je.reset, je.step, je.onehot,
-                        lambda row, p: je.EnvState(row[0], row[1], row[2], jnp.zeros((), jnp.int32)), n_actions=3)
     layout = load_layout("labyrinth")
-    return PPO(env, PPOConfig()), je.make_params(layout, subsystem), layout
+    mdp = tabular_model(layout)
+    index = observation == "index"
+    env = FunctionalEnv(je.reset, je.step, je.state_index if index else je.onehot,
+                        lambda row, p: je.EnvState(row[0], row[1], row[2], jnp.zeros((), jnp.int32)), n_actions=3,
+                        n_categories=mdp.n_states if index else 0)
+    params = je.make_params(layout, subsystem)
+    if index:
+        feats = jnp.arange(mdp.n_states, dtype=jnp.int32)
+    else:
+        st = jnp.asarray(mdp.states, dtype=jnp.int32)
+        feats = je.onehot(je.EnvState(st[:, 0], st[:, 1], st[:, 2], jnp.zeros(len(st), jnp.int32)), params)
+    return PPO(env, PPOConfig()), params, layout, mdp, feats
 
 
-def _vcrl_throughput(subsystem: str, steps: int, repeats: int, queue) -> None:
+def _vcrl_throughput(subsystem: str, observation: str, steps: int, repeats: int, queue) -> None:
     import jax
 
-    algo, params, _ = _vcrl_setup(subsystem)
+    algo, params, *_ = _vcrl_setup(subsystem, observation)
     t0 = time.perf_counter()
     state = jax.block_until_ready(algo.init(params, 0))
     t_init = time.perf_counter() - t0
@@ -87,7 +104,8 @@ def _vcrl_throughput(subsystem: str, steps: int, repeats: int, queue) -> None:
     queue.put({"rates": rates, "init_s": t_init, "compile_s": t_init + t_first - per_update, "rss_mb": _rss_mb()})
 
 
-def _sb3_setup():
+def _sb3_setup(observation: str):
+    """SB3 PPO (paper settings, 8 envs in a DummyVecEnv, 1 torch thread) on the MiniGrid environment."""
     import numpy as np
 
     from vcrl.envs.layout import load_layout
@@ -96,8 +114,11 @@ def _sb3_setup():
     from vcrl.learn.sb3 import SB3Trainer
 
     layout = load_layout("labyrinth")
-    trainer = SB3Trainer(lambda c: LabyrinthEnv(layout, c, observation="onehot"))  # paper PPO, 8 envs, 1 thread
+    kind = "index" if observation == "index" else "onehot"
+    trainer = SB3Trainer(lambda c: LabyrinthEnv(layout, c, observation=kind))
     mdp = tabular_model(layout)
+    if observation == "index":
+        return trainer, layout, mdp, np.arange(mdp.n_states)
     w, h = layout.shape
     st = np.array(mdp.states)
     obs = np.zeros((len(st), w + h + 4), np.float32)
@@ -106,8 +127,8 @@ def _sb3_setup():
     return trainer, layout, mdp, obs
 
 
-def _sb3_throughput(subsystem: str, steps: int, repeats: int, queue) -> None:
-    trainer, *_ = _sb3_setup()
+def _sb3_throughput(subsystem: str, observation: str, steps: int, repeats: int, queue) -> None:
+    trainer, *_ = _sb3_setup(observation)
     rates = []
     for r in range(repeats):
         state = trainer.train(subsystem, None, 512, seed=1 + r)  # warm-up: build, reset, one update
@@ -118,19 +139,10 @@ def _sb3_throughput(subsystem: str, steps: int, repeats: int, queue) -> None:
     queue.put({"rates": rates, "rss_mb": _rss_mb()})
 
 
-def _vcrl_learning(subsystem: str, seeds: list[int], checkpoints: list[int], queue) -> None:
-    import jax.numpy as jnp
-    import numpy as np
-
-    from vcrl.envs import jax_env as je
-    from vcrl.envs.tabular import tabular_model
+def _vcrl_learning(subsystem: str, observation: str, seeds: list[int], checkpoints: list[int], queue) -> None:
     from vcrl.verify.exact import subtask_success
 
-    algo, params, layout = _vcrl_setup(subsystem)
-    mdp = tabular_model(layout)
-    st = np.array(mdp.states, dtype=np.int32)
-    feats = je.onehot(je.EnvState(jnp.asarray(st[:, 0]), jnp.asarray(st[:, 1]), jnp.asarray(st[:, 2]),
-                                  jnp.zeros(len(st), jnp.int32)), params)
+    algo, params, layout, mdp, feats = _vcrl_setup(subsystem, observation)
     c = layout.subsystem(subsystem)
     out, t0 = {n: [] for n in checkpoints}, time.perf_counter()
     for seed in seeds:
@@ -142,10 +154,10 @@ def _vcrl_learning(subsystem: str, seeds: list[int], checkpoints: list[int], que
     queue.put({"success": out, "wall_s": time.perf_counter() - t0})
 
 
-def _sb3_learning(subsystem: str, seeds: list[int], checkpoints: list[int], queue) -> None:
+def _sb3_learning(subsystem: str, observation: str, seeds: list[int], checkpoints: list[int], queue) -> None:
     from vcrl.verify.exact import subtask_success
 
-    trainer, layout, mdp, obs = _sb3_setup()
+    trainer, layout, mdp, obs = _sb3_setup(observation)
     c = layout.subsystem(subsystem)
     out, t0 = {n: [] for n in checkpoints}, time.perf_counter()
     for seed in seeds:
@@ -192,7 +204,9 @@ def main(argv=None) -> None:
     ap.add_argument("--subsystem", default="c4", help="throughput subsystem (c4, as the issue asks)")
     ap.add_argument("--steps", type=int, default=50_000, help="steps per throughput repeat")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--learn-subsystem", default="c2")
+    ap.add_argument("--learn-subsystem", default="c5")
+    ap.add_argument("--observation", choices=("index", "xyd"), default="index",
+                    help="network input on both sides (index: the backend's default)")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--checkpoints", default="25000,50000,200000", help="comma-separated step counts")
     ap.add_argument("--no-learning", action="store_true", help="skip (d)")
@@ -207,22 +221,23 @@ def main(argv=None) -> None:
     print(f"# PPO benchmark: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
           f"python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}", flush=True)
     t_all = time.perf_counter()
-    jx = _run(_vcrl_throughput, args.subsystem, args.steps, args.repeats)
+    print(f"observation: {args.observation}", flush=True)
+    jx = _run(_vcrl_throughput, args.subsystem, args.observation, args.steps, args.repeats)
     print(f"vcrl throughput: {[round(r) for r in jx['rates']]} steps/s", flush=True)
-    sb = _run(_sb3_throughput, args.subsystem, args.steps, args.repeats)
+    sb = _run(_sb3_throughput, args.subsystem, args.observation, args.steps, args.repeats)
     print(f"SB3 throughput: {[round(r) for r in sb['rates']]} steps/s", flush=True)
     learn = None
     if not args.no_learning:
-        lj = _run(_vcrl_learning, args.learn_subsystem, seeds, checkpoints)
+        lj = _run(_vcrl_learning, args.learn_subsystem, args.observation, seeds, checkpoints)
         print(f"vcrl learning ({lj['wall_s']:.0f} s): {lj['success']}", flush=True)
-        ls = _run(_sb3_learning, args.learn_subsystem, seeds, checkpoints)
+        ls = _run(_sb3_learning, args.learn_subsystem, args.observation, seeds, checkpoints)
         print(f"SB3 learning ({ls['wall_s']:.0f} s): {ls['success']}", flush=True)
         learn = (lj, ls)
 
     rj, rs = statistics.median(jx["rates"]), statistics.median(sb["rates"])
     ratio = rj / rs
     print()
-    print("| measure | vcrl PPO (JAX) | SB3 PPO + MiniGrid | vcrl / SB3 |")
+    print(f"| measure (observation: {args.observation}) | vcrl PPO (JAX) | SB3 PPO + MiniGrid | vcrl / SB3 |")
     print("|---|---|---|---|")
     print(f"| throughput on {args.subsystem}, steps/s (median of {args.repeats} x {args.steps:,}) "
           f"| {rj:,.0f} | {rs:,.0f} | {ratio:.1f}x |")
@@ -236,7 +251,7 @@ def main(argv=None) -> None:
                   f"| {_mean_std(a)} ({sum(x > 0.5 for x in a)}/{len(a)}) "
                   f"| {_mean_std(b)} ({sum(x > 0.5 for x in b)}/{len(b)}) | {_within_noise(a, b)} |")
         print(f"| learning wall time, s ({len(seeds)} seeds x {checkpoints[-1]:,} steps) "
-              f"| {lj['wall_s']:.0f} | {ls['wall_s']:.0f} | {ls['wall_s'] / lj['wall_s']:.1f}x faster |")
+              f"| {lj['wall_s']:.0f} | {ls['wall_s']:.0f} | SB3 takes {ls['wall_s'] / lj['wall_s']:.1f}x as long |")
     print()
     goal = "met" if ratio >= 25 else "NOT met"
     print(f"Goal of at least 25x SB3's throughput: {goal} ({ratio:.1f}x). Total benchmark time "

@@ -184,7 +184,7 @@ def check_summary_form(s: dict, names: list[str]) -> None:
 
 
 def check_run(run: Path, *, routes, n_train: int, n_max: int, budget: int | None = None, rollouts: int,
-              capability_bounds: bool = True, exact: bool = True) -> tuple[dict, list[dict]]:
+              capability_bounds: bool = True, exact: bool = True, estimator: str = "exact") -> tuple[dict, list[dict]]:
     """Every invariant of a finished run directory; returns (summary, iteration lines)."""
     s = read_summary(run)
     config = yaml.safe_load((run / "config.yaml").read_text())
@@ -202,7 +202,8 @@ def check_run(run: Path, *, routes, n_train: int, n_max: int, budget: int | None
         assert s["total_steps"] == 0
     else:
         assert [r["iteration"] for r in lines] == list(range(1, s["iterations"] + 1))
-    if exact:
+    assert config["loop"]["estimator"] == estimator
+    if exact and estimator == "exact":
         assert s["confidence"] is None
     else:
         assert s["confidence"] == config["loop"]["confidence"]
@@ -253,8 +254,10 @@ def check_run(run: Path, *, routes, n_train: int, n_max: int, budget: int | None
             assert subs[n]["capped"] == (subs[n]["steps"] >= n_max), n
         total += r["steps_trained"]
         assert r["total_steps"] == total <= budget
-        if exact:
+        if exact and estimator == "exact":
             assert subs[t]["lower_bound"] == subs[t]["exact"]
+        else:  # a Clopper-Pearson lower bound lies below the rollout mean
+            assert subs[t]["lower_bound"] <= subs[t]["estimate"]
         prev = subs
     assert s["total_steps"] == total <= budget
     # the summary repeats the last line
@@ -288,15 +291,16 @@ def _approx(x: float):
 
 
 @pytest.fixture(scope="session")
-def jax_cache(tmp_path_factory) -> dict:
-    """Environment for `vcrl` subprocesses sharing one JAX compilation cache for this test session.
+def jax_cache(request) -> dict:
+    """Environment for `vcrl` subprocesses sharing one JAX compilation cache (kept in .pytest_cache).
 
     PPO compiles for 10-30 s per process on two cores; with the cache only the
-    first process of the session pays (the cache changes no result: the same
-    executables are loaded instead of rebuilt).
+    first process pays (the cache changes no result: the same executables are
+    loaded instead of rebuilt; entries are keyed by the computation, so a change
+    of the code only adds entries).
     """
     return {
-        "JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("jax-cache")),
+        "JAX_COMPILATION_CACHE_DIR": str(request.config.cache.mkdir("jax-compilation-cache")),
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
         "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
     }

@@ -3,7 +3,8 @@
 One uninterrupted run B and one run A killed with SIGKILL after two complete
 iterations, then resumed; B is also verified, reported and checked for every
 invariant of the loop (summary form, Theorem 1 on every iteration, caps,
-steps, budget).  The monolithic baseline runs on the same layout.
+steps, budget).  A run C with a smaller N_max ends honestly infeasible after
+a refinement.  The monolithic baseline runs on the same layout.
 """
 
 from __future__ import annotations
@@ -32,10 +33,14 @@ from test_icrl_common import (
     write_yaml,
 )
 
-# Small: 5 PPO rollouts of 512 steps per iteration, capped after 4 iterations; measured on seed 0: 6 iterations,
-# 15,360 steps, a capped at exact 0.944, b 0.989, guaranteed 0.934 >= 0.9 (the layout's delta is 0.1).
-LOOP = {"n_train": 2560, "n_max": 10240, "rollouts": 100, "estimate_rollouts": 100}
+# Small: 5 PPO rollouts of 512 steps per iteration, capped after 3 iterations, delta 0.03.  Measured on seed 0:
+# 5 iterations, 12,800 steps, all on the left route a-b: a capped at exact 0.9976, b 0.9938, guaranteed 0.9914.
+LOOP = {"n_train": 2560, "n_max": 7680, "rollouts": 100, "estimate_rollouts": 100}
+DELTA = "0.03"
 KILL_AFTER = 2
+# Capped after 2 iterations.  Measured on seed 0: a caps at 0.9627 < 0.97, so the plan moves to the right
+# route c-d; c caps at 0.0016 after 5,120 steps, and the run ends infeasible after 6 iterations.
+LOOP_C = {**LOOP, "n_max": 5120}
 
 
 @pytest.fixture(scope="module")
@@ -43,12 +48,12 @@ def runs(tmp_path_factory, jax_cache):  # noqa: F811
     tmp = tmp_path_factory.mktemp("ppo")
     cfg = write_yaml(tmp / "config.yaml", {"loop": LOOP})
     b = tmp / "B"
-    rb = run_vcrl("run", TWO_ROOMS, "--config", cfg, "--out", b, "--json", env=jax_cache)
+    rb = run_vcrl("run", TWO_ROOMS, "--config", cfg, "--delta", DELTA, "--out", b, "--json", env=jax_cache)
     assert rb.returncode == 0, rb.stderr
 
     a = tmp / "A"
     proc = subprocess.Popen(
-        vcrl_cmd("run", TWO_ROOMS, "--config", cfg, "--out", a, "--json", "--no-report"),
+        vcrl_cmd("run", TWO_ROOMS, "--config", cfg, "--delta", DELTA, "--out", a, "--json", "--no-report"),
         cwd=REPO, env=cli_env(jax_cache), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
     deadline = time.monotonic() + 240
@@ -72,9 +77,9 @@ def test_end_to_end_satisfied(runs):
     s, lines = check_run(runs.b, routes=ROUTES["two-rooms"], rollouts=LOOP["rollouts"], n_train=LOOP["n_train"],
                          n_max=LOOP["n_max"])
     assert s["status"] == "satisfied", s["reason"]
-    assert s["seed"] == 0 and s["delta"] == 0.1 and s["confidence"] is None
+    assert s["seed"] == 0 and s["delta"] == 0.03 and s["confidence"] is None
     assert tuple(s["path"]) in ROUTES["two-rooms"]
-    assert s["guaranteed_success"] >= 0.9 and s["exact_success"] >= s["guaranteed_success"] - 1e-9
+    assert s["guaranteed_success"] >= 0.97 and s["exact_success"] >= s["guaranteed_success"] - 1e-9
     assert s["iterations"] >= 3 and s["total_steps"] == sum(r["steps_trained"] for r in lines)
     assert s["estimation_steps"] > 0 and s["wall_time_s"] > 0
     # PPO trains whole rollouts of 8 x 64 = 512 steps
@@ -149,12 +154,24 @@ def test_baseline_monolithic_summary_form(runs, jax_cache):  # noqa: F811
     assert "monolithic PPO" in r.stderr
 
 
-@pytest.mark.xfail(strict=True, reason="PPO trains whole 512-step rollouts, so the last chunk overshoots the budget")
-def test_ppo_budget_is_not_exceeded(runs, jax_cache):  # noqa: F811
-    cfg = write_yaml(runs.tmp / "budget.yaml", {"loop": {**LOOP, "budget": 3000}})
-    out = runs.tmp / "budget"
-    r = run_vcrl("run", TWO_ROOMS, "--config", cfg, "--out", out, "--json", "--no-report", env=jax_cache)
+def test_honest_infeasible_after_refinement(runs, jax_cache):  # noqa: F811
+    cfg = write_yaml(runs.tmp / "c.yaml", {"loop": LOOP_C})
+    c = runs.tmp / "C"
+    r = run_vcrl("run", TWO_ROOMS, "--config", cfg, "--delta", DELTA, "--out", c, "--json", "--no-report", env=jax_cache)
     assert r.returncode == 0, r.stderr
-    s = json.loads(r.stdout)
-    assert s["status"] == "budget_exhausted"
-    assert s["total_steps"] <= 3000, f"{s['total_steps']} training steps for a budget of 3000"
+    s, lines = check_run(c, routes=ROUTES["two-rooms"], rollouts=LOOP["rollouts"], n_train=LOOP["n_train"],
+                         n_max=LOOP_C["n_max"])
+    assert s["status"] == "infeasible", s["reason"]
+    reason = s["reason"]
+    assert reason.startswith("the upper bounds allow at most ") and "< 0.97" in reason
+    assert "a-b at most" in reason and "c-d at most" in reason
+    capped = [n for n, v in s["subsystems"].items() if v["capped"]]
+    assert capped and all(n in reason for n in capped)
+    # every route is blocked by a subsystem capped below what the route needs
+    for route in ROUTES["two-rooms"]:
+        assert any(s["subsystems"][n]["capped"] for n in route), route
+    # the plan was refined: it moved from a-b to c-d once a was capped
+    planned = [tuple(x["planned_route"]) for x in lines]
+    assert planned[0] == ("a", "b") and ("c", "d") in planned
+    first_cd = planned.index(("c", "d"))
+    assert lines[first_cd - 1]["subsystems"]["a"]["capped"]

@@ -40,19 +40,16 @@ def _start(row, params):
     return je.EnvState(row[0], row[1], row[2], jnp.zeros((), jnp.int32))
 
 
-ENV = FunctionalEnv(je.reset, je.step, je.onehot, _start, n_actions=3)
+# The labyrinth backend's trainer: the network input is the tabular state's index, one-hot encoded by
+# the first layer (what SB3 does for a Discrete observation space).
+ENV = FunctionalEnv(je.reset, je.step, je.state_index, _start, n_actions=3, n_categories=MDP.n_states)
 ALGO = PPO(ENV, PPOConfig())
 STATES = np.array(MDP.states, dtype=np.int32)
 
 
-def all_features(params) -> jax.Array:
-    z = jnp.zeros(len(STATES), jnp.int32)
-    return je.onehot(je.EnvState(jnp.asarray(STATES[:, 0]), jnp.asarray(STATES[:, 1]), jnp.asarray(STATES[:, 2]), z), params)
-
-
 def exact_success(algo: PPO, params, name: str) -> float:
     c = LAYOUT.subsystem(name)
-    table = algo.action_probs(params, all_features(je.make_params(LAYOUT, name)))
+    table = algo.action_probs(params, jnp.arange(MDP.n_states, dtype=jnp.int32))
     return subtask_success(MDP, table, c.entry, c.exit, c.horizon).infimum
 
 
@@ -78,7 +75,7 @@ def subsystem_meta(name: str) -> dict:
 
 
 def test_ppo_learns_c0_well_above_the_uniform_policy():
-    """30 rollouts (15,360 steps) raise c0's exact success from ~0.11 to ~0.9 (0.89-0.92 over seeds 0-4)."""
+    """30 rollouts (15,360 steps) raise c0's exact success from 0.114 (uniform) to above 0.99."""
     params = je.make_params(LAYOUT, "c0")
     baseline = uniform_success("c0")
     assert 0.10 < baseline < 0.13
@@ -88,7 +85,25 @@ def test_ppo_learns_c0_well_above_the_uniform_policy():
     state = ALGO.train(state, params, 30 * 512, callback=lambda i, n, s, m: seen.append((i, n, int(s.steps))))
     assert seen[-1] == (30, 30, 30 * 512) and len(seen) == 30
     learned = exact_success(ALGO, state.params, "c0")
-    assert learned >= 0.6 and learned >= baseline + 0.4, (baseline, learned)
+    assert learned >= 0.9 and learned >= baseline + 0.4, (baseline, learned)  # 0.994-0.997 over seeds 0-4
+
+
+def test_index_input_is_a_dense_layer_on_the_one_hot():
+    """The lookup first layer (n_categories > 0) computes nn.Dense on one_hot(index), with the same parameters."""
+    from vcrl.learn.ppo import ActorCritic
+
+    n = 50
+    lookup = ActorCritic(3, (64, 64), n_categories=n)
+    dense = ActorCritic(3, (64, 64))
+    idx = jnp.array([0, 5, 17, n - 1], jnp.int32)
+    params = lookup.init(jax.random.PRNGKey(0), idx)
+    logits_a, value_a = lookup.apply(params, idx)
+    p = params["params"]  # the same parameters under the dense network's layer names (pi layers, then vf layers)
+    order = ["OneHotDense_0", "Dense_0", "OneHotDense_1", "Dense_1", "Dense_2", "Dense_3"]
+    assert sorted(p) == sorted(order)
+    renamed = {"params": {f"Dense_{i}": p[name] for i, name in enumerate(order)}}
+    logits_b, value_b = dense.apply(renamed, jax.nn.one_hot(idx, n))
+    assert np.allclose(logits_a, logits_b, atol=1e-6) and np.allclose(value_a, value_b, atol=1e-6)
 
 
 # ---------------------------------------------------------------- continuing, determinism
@@ -330,13 +345,13 @@ def test_not_a_vcrl_policy(saved):
 
 
 def test_file_of_another_trainer_structure(saved):
-    """Templates of other trainers, built without compiling: other layers (paths differ), other shapes."""
+    """Templates of other trainers, built from this one without compiling: a layer fewer, other shapes."""
     path, s0, _ = saved
-    feats = s0.features[:1]
-    one_layer = PPO(ENV, PPOConfig(hidden=(64,))).network.init(jax.random.PRNGKey(0), feats)
-    assert "parameter structure differs" in _one_line_error(path, s0._replace(params=one_layer))
-    narrow = PPO(ENV, PPOConfig(hidden=(32, 32))).network.init(jax.random.PRNGKey(0), feats)
-    msg = _one_line_error(path, s0._replace(params=narrow))
+    layers = dict(s0.params["params"])
+    layers.pop(sorted(layers)[1])  # a network with one layer fewer
+    assert "parameter structure differs" in _one_line_error(path, s0._replace(params={"params": layers}))
+    narrow = jax.tree.map(lambda x: jnp.zeros(tuple(32 if d == 64 else d for d in x.shape), x.dtype), s0.params)
+    msg = _one_line_error(path, s0._replace(params=narrow))  # hidden (32, 32) instead of (64, 64)
     assert "does not fit" in msg and "shape" in msg
     sixteen_envs = jax.tree.map(lambda x: jnp.concatenate([x, x]), (s0.env_state, s0.features))
     msg = _one_line_error(path, s0._replace(env_state=sixteen_envs[0], features=sixteen_envs[1]))

@@ -188,7 +188,8 @@ def cmd_run(args) -> int:
     else:
         if args.layout is None:
             raise UsageError("a layout is needed (e.g. 'labyrinth'), or --resume DIR")
-        config = experiment.resolve(args.layout, experiment.load_config(args.config), args.seed, args.delta, args.trainer)
+        user = experiment.with_env(experiment.load_config(args.config), args.observation, args.tile_size)
+        config = experiment.resolve(args.layout, user, args.seed, args.delta, args.trainer)
         out = Path(args.out) if args.out else experiment.default_out(config)
         from vcrl.rundir import RunDir
 
@@ -292,12 +293,14 @@ def build_parser() -> argparse.ArgumentParser:
     plan.set_defaults(func=cmd_plan)
 
     run = sub.add_parser("run", help="run ICRL (Algorithm 1) on a labyrinth layout")
-    run.add_argument("layout", nargs="?", help="a layout file, or a built-in layout (labyrinth)")
+    run.add_argument("layout", nargs="?", help="a layout file, or a built-in layout (labyrinth, labyrinth-pixels)")
     run.add_argument("--seed", type=int, help="random seed (default 0)")
     run.add_argument("--out", help="run directory (default runs/<layout>-seed<N>-<time>)")
     run.add_argument("--delta", type=float, help="allowed failure probability (default: the layout's)")
     run.add_argument("--config", help="YAML file with trainer, ppo and loop parameters")
     run.add_argument("--trainer", choices=["ppo", "optimal"], help="ppo (default) or the value-iteration oracle")
+    run.add_argument("--observation", choices=["index", "xyd", "pixels"], help="network input (pixels: egocentric images, Nature CNN)")
+    run.add_argument("--tile-size", type=int, metavar="N", help="pixels per cell of the egocentric view (implies --observation pixels)")
     run.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last complete iteration")
     run.add_argument("--json", action="store_true", help="print summary.json on stdout")
     run.add_argument("--no-report", action="store_true", help="do not write report.html")

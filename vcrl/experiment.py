@@ -25,7 +25,21 @@ class ConfigError(ValueError):
 
 
 CONFIG_SECTIONS = {"trainer", "env", "ppo", "loop"}
-ENV_KEYS = {"observation"}
+ENV_KEYS = {"observation", "pixels"}
+#: Built-in run names that stand for a layout plus settings (`vcrl run labyrinth-pixels`): the paper's
+#: Section 6.2, the labyrinth seen through egocentric images (vcrl.envs.pixels) with the Nature CNN.
+PRESETS = {"labyrinth-pixels": ("labyrinth", {"env": {"observation": "pixels"}})}
+
+
+def with_env(user: dict, observation: str | None = None, tile_size: int | None = None) -> dict:
+    """`user` with the command line's env settings on top (`--tile-size` implies image observations)."""
+    env = dict(user.get("env") or {})
+    if tile_size is not None:
+        env.setdefault("observation", "pixels")
+        env["pixels"] = {**(env.get("pixels") or {}), "tile_size": tile_size}
+    if observation is not None:
+        env["observation"] = observation
+    return {**user, "env": env} if env else user
 
 
 def load_config(path: str | Path | None) -> dict:
@@ -56,6 +70,10 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
     from vcrl.envs.layout import load_layout, resolve_layout_path
     from vcrl.learn.ppo import PPOConfig
 
+    preset = None
+    if str(layout) in PRESETS and not Path(layout).exists():
+        preset, (layout, defaults) = str(layout), PRESETS[str(layout)]
+        user = {**defaults, **user, **{k: {**v, **user.get(k, {})} for k, v in defaults.items()}}
     lay = load_layout(layout)
     loop = dict(user.get("loop", {}))
     if seed is not None:
@@ -66,8 +84,9 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         icrl = ICRLConfig.from_dict(loop)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"invalid loop parameter: {exc}") from None
+    image_obs = (user.get("env") or {}).get("observation") == "pixels"
     try:
-        ppo = PPOConfig(**user.get("ppo", {}))
+        ppo = PPOConfig(**{**({"network": "cnn"} if image_obs else {}), **user.get("ppo", {})})
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"invalid ppo parameter: {exc}") from None
     trainer = trainer or user.get("trainer", "ppo")
@@ -81,6 +100,21 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         raise ConfigError(f"unknown env parameters: {', '.join(sorted(map(str, unknown)))}")
     if env["observation"] not in OBSERVATIONS:
         raise ConfigError(f"unknown observation {env['observation']!r}: choose one of {', '.join(OBSERVATIONS)}")
+    if env["observation"] == "pixels":
+        from vcrl.envs.pixels import PixelConfig
+
+        try:
+            pixels = PixelConfig.from_dict(env.get("pixels"))
+            pixels.check_cnn()
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"invalid pixels setting: {exc}") from None
+        if ppo.network != "cnn":
+            raise ConfigError("image observations (env observation: pixels) need ppo network: cnn")
+        env["pixels"] = pixels.to_dict()
+    elif env.get("pixels") is not None:
+        raise ConfigError("env 'pixels' settings need env observation: pixels")
+    elif ppo.network == "cnn":
+        raise ConfigError("ppo network 'cnn' needs image observations (env observation: pixels)")
     versions = {}
     for pkg in ("numpy", "scipy", "jax", "jaxlib", "flax", "optax", "minigrid", "gymnasium", "pyscipopt"):
         try:
@@ -92,6 +126,7 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         "python": platform.python_version(),
         "versions": versions,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "preset": preset,
         "layout": {"name": lay.name, "source": lay.source, "text": resolve_layout_path(layout).read_text()},
         "trainer": trainer,
         "env": env,
@@ -114,7 +149,7 @@ def build(config: dict):
 
 def default_out(config: dict) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{config['layout']['name']}-seed{config['loop']['seed']}-{stamp}"
+    return Path("runs") / f"{config.get('preset') or config['layout']['name']}-seed{config['loop']['seed']}-{stamp}"
 
 
 def run(config: dict, out: Path, on_event=None) -> tuple[dict, RunDir]:

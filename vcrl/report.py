@@ -60,7 +60,8 @@ def plot_success(history: list[dict], delta: float, plots: Path) -> Path:
     bx.set_xlabel("training steps")
     bx.set_ylabel("certified subsystem success")
     bx.set_ylim(-0.02, 1.02)
-    bx.legend(ncol=4, fontsize=7, loc="lower right")
+    if bx.lines:  # no curve when nothing was trained: a legend would only warn
+        bx.legend(ncol=4, fontsize=7, loc="lower right")
     png = _save(fig, plots, "success")
     plt.close(fig)
     return png
@@ -125,6 +126,18 @@ def plot_route(config: dict, route: list[str], plots: Path) -> Path | None:
     return png
 
 
+def plot_views(config: dict, route: list[str], plots: Path) -> Path | None:
+    """The egocentric image observations at the route's entry and exit states (runs with observation: pixels)."""
+    if (config.get("env") or {}).get("observation") != "pixels":
+        return None
+    try:
+        from vcrl.envs.pixels import route_views
+
+        return route_views(config, route, plots / "views.png")
+    except Exception:  # a report should not fail on views it cannot render
+        return None
+
+
 def _img(png: Path | None) -> str:
     if png is None:
         return ""
@@ -153,6 +166,7 @@ def write_report(run_dir: str | Path) -> Path:
     if history:
         figs += [plot_success(history, delta, plots), plot_schedule(history, plots)]
     route_png = plot_route(config, summary.get("path", []), plots)
+    views_png = plot_views(config, summary.get("path", []), plots)
 
     # Table 1: requirements before and after each refinement (each change of the planned route)
     refinements, last = [], None
@@ -210,6 +224,7 @@ success. The predicted success uses point estimates, as the paper does.</p>
 <h2>Subtask requirements at each refinement (Table 1)</h2>{t1}
 <h2>Subsystems</h2>{t_sub}
 <h2>Final route</h2>{_img(route_png)}
+{f"<h2>Egocentric image observations (the policies' input)</h2>{_img(views_png)}" if views_png else ""}
 </body></html>
 """
     out = run / "report.html"

@@ -29,7 +29,9 @@ TRAINERS = ("ppo", "optimal")
 # Fully observable network inputs: the one-hot of the tabular state (what SB3 feeds an MLP for a
 # Discrete observation space), or one-hot x, y and d concatenated.  With the factored "xyd" input
 # PPO plateaus on c1 at ~0.95 exact success; with "index" it reaches 1.0 within 50k steps.
-OBSERVATIONS = ("index", "xyd")
+# "pixels": the agent's egocentric RGB view rendered by MiniGrid (vcrl.envs.pixels; the paper's Section 6.2),
+# looked up per state, with the Nature CNN; the policy table applies the CNN to every state's image.
+OBSERVATIONS = ("index", "xyd", "pixels")
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,7 @@ class LabyrinthBackend:
     trainer: str = "ppo"
     ppo: dict = field(default_factory=dict)  # PPOConfig overrides
     observation: str = "index"  # network input: "index" (one-hot of the state) or "xyd" (one-hot x, y, d)
+    pixels: dict | None = None  # observation "pixels": PixelConfig settings (tile_size, view_size, see_through_walls)
 
     def __post_init__(self):
         self.layout = load_layout(self.layout)
@@ -55,6 +58,17 @@ class LabyrinthBackend:
             raise ValueError(f"unknown trainer '{self.trainer}': choose one of {', '.join(TRAINERS)}")
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"unknown observation '{self.observation}': choose one of {', '.join(OBSERVATIONS)}")
+        if self.observation == "pixels":
+            from vcrl.envs.pixels import PixelConfig
+
+            self.pixel_config = PixelConfig.from_dict(self.pixels)
+            self.pixels = self.pixel_config.to_dict()
+            self.ppo = {"network": "cnn", **self.ppo}
+            if self.ppo["network"] != "cnn":
+                raise ValueError("image observations need the CNN: set ppo network to 'cnn'")
+            self.pixel_config.check_cnn()
+        elif self.pixels is not None:
+            raise ValueError("pixels settings need observation 'pixels'")
         self.mdp = tabular_model(self.layout)
         self.spec: Spec = self.layout.spec()
         self.tabular = True
@@ -68,6 +82,10 @@ class LabyrinthBackend:
         from vcrl.envs import jax_env as je
         from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig
 
+        if self.observation == "pixels":
+            from vcrl.envs.pixels import pixel_functional_env
+
+            return PPO(pixel_functional_env(), PPOConfig(**self.ppo))
         index = self.observation == "index"
         env = FunctionalEnv(
             je.reset,
@@ -83,6 +101,11 @@ class LabyrinthBackend:
     def env_params(self) -> dict[str, Any]:
         from vcrl.envs import jax_env as je
 
+        if self.observation == "pixels":
+            from vcrl.envs.pixels import PixelParams
+
+            images = self.features  # one table, shared by every subsystem
+            return {c.name: PixelParams(je.make_params(self.layout, c.name), images) for c in self.layout.subsystems}
         return {c.name: je.make_params(self.layout, c.name) for c in self.layout.subsystems}
 
     @cached_property
@@ -94,6 +117,10 @@ class LabyrinthBackend:
 
         if self.observation == "index":
             return jnp.arange(self.mdp.n_states, dtype=jnp.int32)
+        if self.observation == "pixels":  # every state's egocentric image, rendered by MiniGrid
+            from vcrl.envs.pixels import pixel_table
+
+            return jnp.asarray(pixel_table(self.layout, self.pixel_config))
         st = np.asarray(self.mdp.states, dtype=np.int32)
         p = next(iter(self.env_params.values()))
         return je.onehot(je.EnvState(*(jnp.asarray(st[:, i]) for i in range(3)), jnp.zeros(len(st), jnp.int32)), p)
@@ -101,7 +128,7 @@ class LabyrinthBackend:
     def config(self) -> dict:
         from vcrl.learn.ppo import PPOConfig
 
-        return {"trainer": self.trainer, "observation": self.observation, "ppo": asdict(PPOConfig(**self.ppo))}
+        return {"trainer": self.trainer, "observation": self.observation, "pixels": self.pixels, "ppo": asdict(PPOConfig(**self.ppo))}
 
     def train(self, name: str, state, n_steps: int, seed: int):
         if self.trainer == "optimal":
@@ -109,16 +136,35 @@ class LabyrinthBackend:
         params = self.env_params[name]
         if state is None:
             state = self.algo.init(params, seed)
-        return self.algo.train(state, params, n_steps)
+        import jax
+
+        # JAX dispatches asynchronously: wait, so that the loop's train time (steps/s) is the real one
+        return jax.block_until_ready(self.algo.train(state, params, n_steps))
 
     def _oracle(self, name: str, state, n_steps: int) -> OracleState:
-        from vcrl.verify.policies import reach_q_values
+        """Finite-horizon value iteration; the stationary policy greedy with T_c steps to go.
 
+        sigma* itself needs a policy that depends on the steps left; a
+        stationary policy cannot always match it (c4: 0.9755 against 0.9877).
+        """
         if state is None:
-            c = self.spec.subsystem(name)
-            q = reach_q_values(self.mdp, c.exit, discount=0.99, iterations=4 * c.horizon)
+            mdp, c = self.mdp, self.spec.subsystem(name)
+            goal = np.zeros(mdp.n_states, bool)
+            goal[mdp.indices(c.exit)] = True
+            goal &= ~mdp.absorbing
+            free = ~goal & ~mdp.absorbing
+            value = goal.astype(float)
+            for _ in range(c.horizon - 1):
+                value = np.where(free, (mdp.probs * value[mdp.next_states]).sum(axis=2).max(axis=1), value)
+            q = (mdp.probs * value[mdp.next_states]).sum(axis=2)
+            # many actions tie at success ~1 with T_c steps to go; break ties towards the exit
+            # (discounted reach), or a tied policy may turn on the spot forever
+            from vcrl.verify.policies import reach_q_values
+
+            fast = reach_q_values(mdp, c.exit, discount=0.99, iterations=4 * c.horizon)
+            score = np.where(q >= q.max(axis=1, keepdims=True) - 1e-12, fast, -np.inf)
             table = np.zeros_like(q)
-            table[np.arange(len(q)), q.argmax(axis=1)] = 1.0
+            table[np.arange(len(q)), score.argmax(axis=1)] = 1.0
             return OracleState(table, int(n_steps))
         return OracleState(state.table, state.steps + int(n_steps))
 
@@ -131,6 +177,10 @@ class LabyrinthBackend:
             return np.full((self.mdp.n_states, self.mdp.n_actions), 1.0 / self.mdp.n_actions)
         if isinstance(state, OracleState):
             return state.table
+        if self.observation == "pixels":  # the CNN on every state's image, in fixed-size batches
+            from vcrl.envs.pixels import batched_action_probs
+
+            return batched_action_probs(self.algo, state.params, self.features)
         return self.algo.action_probs(state.params, self.features)
 
     # -- verification ----------------------------------------------------------------

@@ -151,7 +151,7 @@ class PixelLabyrinthEnv(LabyrinthEnv):
 
     def gen_obs(self) -> Any:
         if self.images is not None:
-            return self.images[self._index[self.state]]
+            return self.images[self._index[self.state]].copy()
         return self.egocentric_view()
 
 
@@ -232,6 +232,24 @@ def pixel_start(row, params: PixelParams):
     return je.EnvState(row[0], row[1], row[2], jnp.zeros((), jnp.int32))
 
 
+def batched_action_probs(algo, params, images, batch: int = 128) -> np.ndarray:
+    """`algo.action_probs` over many images in fixed-size batches (the last one padded: one compile, bounded memory).
+
+    Row i is pi(. | images[i]): with the image table this is the vision
+    policy as a table over tabular states, the input of exact verification.
+    """
+    images = jnp.asarray(images)
+    n = images.shape[0]
+    out = []
+    for i in range(0, n, batch):
+        chunk = images[i : i + batch]
+        k = chunk.shape[0]
+        if k < batch:
+            chunk = jnp.concatenate([chunk, jnp.zeros((batch - k, *chunk.shape[1:]), chunk.dtype)])
+        out.append(algo.action_probs(params, chunk)[:k])
+    return np.concatenate(out) if out else np.zeros((0, algo.env.n_actions))
+
+
 @lru_cache(maxsize=1)
 def pixel_functional_env():
     """The `FunctionalEnv` for vcrl's PPO: image features by table lookup (one object, so compiles are shared)."""
@@ -268,3 +286,33 @@ def view_grid(images: np.ndarray, labels: list[str], path: str | Path, columns: 
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def route_views(config: dict, route: list[str], path: str | Path, limit: int = 12) -> Path:
+    """The egocentric views a run's policies see at the entry and exit states of its route, as a PNG grid.
+
+    `config` is a run's config.yaml (its layout text and `env.pixels`); with
+    no route, every subsystem's entry and exit states are shown (up to `limit`).
+    """
+    import yaml
+
+    from vcrl.envs.layout import layout_from_dict
+
+    lay = layout_from_dict(yaml.safe_load(config["layout"]["text"]), source=config["layout"]["source"])
+    cfg = PixelConfig.from_dict((config.get("env") or {}).get("pixels"))
+    names = [n for n in route if n in lay.names] or list(lay.names)
+    arrows = "ESWN"
+    states, labels = [], []
+    for n in names:
+        c = lay.subsystem(n)
+        for what, group in (("entry", c.entry), ("exit", c.exit)):
+            s = sorted(group)[0]
+            if s not in states:
+                states.append(s)
+                labels.append(f"{n} {what} ({s[0]}, {s[1]}, {arrows[s[2]]})")
+    states, labels = states[:limit], labels[:limit]
+    index = {s: i for i, s in enumerate(lay.states)}
+    table = pixel_table(lay, cfg)
+    images = np.stack([table[index[s]] for s in states])
+    title = f"egocentric views: {cfg.view_size} x {cfg.view_size} cells, tile {cfg.tile_size} -> {cfg.side} x {cfg.side} RGB"
+    return view_grid(images, labels, path, columns=4, title=title)

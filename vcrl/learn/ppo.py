@@ -72,8 +72,15 @@ class PPOConfig:
 
     def __post_init__(self):
         for name in ("n_envs", "n_steps", "minibatch_size", "n_epochs"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive")
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        for name in ("gamma", "gae_lambda", "clip", "ent_coef", "vf_coef", "learning_rate", "max_grad_norm", "adam_eps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or v < 0:
+                raise ValueError(f"{name} must be a non-negative number, got {v!r}")
+        if isinstance(self.hidden, str) or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in self.hidden):
+            raise ValueError(f"hidden must be a list of positive integers, got {self.hidden!r}")
         if self.rollout_size % self.minibatch_size:
             raise ValueError(
                 f"n_envs * n_steps = {self.rollout_size} must be a multiple of minibatch_size = {self.minibatch_size}"
@@ -101,14 +108,52 @@ def _dense(n: int, gain: float) -> nn.Dense:
     return nn.Dense(n, kernel_init=nn.initializers.orthogonal(gain), bias_init=nn.initializers.zeros)
 
 
+def valid_conv(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
+    """A VALID strided convolution (NHWC, HWIO kernel) as unit-stride patches and one matmul.
+
+    The same function as `nn.Conv(padding="VALID")`, about 6x faster on CPU for
+    the Nature CNN (XLA's CPU convolution and its gradient are slow for these
+    shapes).  When the kernel is a multiple of the stride the input is first
+    rearranged space-to-depth, so few patches are sliced.
+    """
+    k, s = kernel.shape[0], stride
+    *lead, h, w, c = x.shape
+    oh, ow = (h - k) // s + 1, (w - k) // s + 1
+    if s > 1 and k % s == 0:
+        q = k // s
+        x = x[..., : s * (oh - 1) + k, : s * (ow - 1) + k, :]
+        x = x.reshape(*lead, oh - 1 + q, s, ow - 1 + q, s, c)
+        x = jnp.swapaxes(x, -4, -3).reshape(*lead, oh - 1 + q, ow - 1 + q, s * s * c)
+        kernel = kernel.reshape(q, s, q, s, c, -1).transpose(0, 2, 1, 3, 4, 5).reshape(q, q, s * s * c, -1)
+        k, s, c = q, 1, s * s * c
+    cols = [x[..., i : i + s * (oh - 1) + 1 : s, j : j + s * (ow - 1) + 1 : s, :] for i in range(k) for j in range(k)]
+    patches = jnp.concatenate(cols, axis=-1) if len(cols) > 1 else cols[0]
+    return patches @ kernel.reshape(k * k * c, -1)
+
+
+class _Conv(nn.Module):
+    """`nn.Conv(features, (k, k), (s, s), padding="VALID")` with the same parameters, computed by `valid_conv`."""
+
+    features: int
+    kernel_size: int
+    stride: int
+
+    @nn.compact
+    def __call__(self, x):
+        k = self.kernel_size
+        kernel = self.param("kernel", nn.initializers.orthogonal(math.sqrt(2)), (k, k, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        return valid_conv(x, kernel, self.stride) + bias
+
+
 class NatureCNN(nn.Module):
     """The Nature-DQN torso (32x8x8/4, 64x4x4/2, 64x3x3/1, dense 512), as in the paper's Section 6.2."""
 
     @nn.compact
     def __call__(self, x):
         x = x.astype(jnp.float32) / 255.0
-        for feat, k, s in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
-            x = nn.relu(nn.Conv(feat, (k, k), (s, s), padding="VALID", kernel_init=nn.initializers.orthogonal(math.sqrt(2)))(x))
+        for i, (feat, k, s) in enumerate(((32, 8, 4), (64, 4, 2), (64, 3, 1))):
+            x = nn.relu(_Conv(feat, k, s, name=f"Conv_{i}")(x))
         x = x.reshape(x.shape[:-3] + (-1,))
         return nn.relu(_dense(512, math.sqrt(2))(x))
 

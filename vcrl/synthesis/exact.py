@@ -119,7 +119,8 @@ def explain_infeasible(hlm: HLM, upper: np.ndarray, required: float, max_routes:
             Route(
                 path=tuple(hlm.names[k] for k in ks),
                 max_success=float(np.prod(upper[ks])),
-                blocking=tuple(hlm.names[k] for k in ks if upper[k] < 1.0),
+                # caps within 1e-6 of 1 (e.g. sigma* = 1 - 1e-9) block nothing a user can act on
+                blocking=tuple(hlm.names[k] for k in ks if upper[k] < 1.0 - 1e-6),
             )
         )
         if len(routes) >= max_routes:

@@ -1,0 +1,155 @@
+"""Vision policies on egocentric images, verified exactly: the CNN induces a policy over tabular states.
+
+- vcrl's PPO with the Nature CNN, trained briefly on the two-rooms layout: its
+  policy table is the network applied to every state's rendered image (and to
+  MiniGrid's live rendering), and Theorem 1 holds on the composition: the
+  exact composite success >= the HLM value with p_c = inf_s sigma_c(s).
+- SB3's CnnPolicy through the SB3 adapter on the same images.
+- `vcrl run` with image observations: configuration, a tiny real run, verify.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("minigrid")
+pytest.importorskip("jax")
+
+from test_icrl_common import jax_cache, run_vcrl  # noqa: E402,F401
+
+from vcrl.envs.layout import load_layout  # noqa: E402
+from vcrl.envs.pixels import PixelConfig, PixelLabyrinthEnv, pixel_table  # noqa: E402
+from vcrl.envs.tabular import tabular_model  # noqa: E402
+
+TWO_ROOMS = "tests/data/two-rooms.yaml"
+SMALL_PPO = {"n_envs": 8, "n_steps": 32, "n_epochs": 2, "minibatch_size": 128}  # 2 minibatches: a short compile
+
+
+def test_cnn_policy_table_is_the_network_on_the_images_and_theorem1_holds():
+    from vcrl.envs.backend import LabyrinthBackend
+    from vcrl.hlm import build_hlm, max_reach
+
+    be = LabyrinthBackend(TWO_ROOMS, observation="pixels", ppo=SMALL_PPO)
+    assert be.algo.config.network == "cnn" and be.pixels == PixelConfig().to_dict()
+    images = np.asarray(be.features)
+    np.testing.assert_array_equal(images, pixel_table(be.layout, PixelConfig()))
+    policies = {}
+    for k, name in enumerate(("a", "b")):
+        policies[name] = be.train(name, None, 4096, seed=k)
+        assert be.steps(policies[name]) >= 4096
+
+    # the table is the CNN on each state's image: in any batch, and on MiniGrid's live rendering
+    table = be.table("a", policies["a"])
+    assert table.shape == (be.mdp.n_states, 3)
+    np.testing.assert_allclose(table.sum(axis=1), 1.0, atol=1e-12)
+    direct = be.algo.action_probs(policies["a"].params, images)
+    np.testing.assert_allclose(table, direct, atol=1e-5)
+    env = PixelLabyrinthEnv(be.layout, "a")  # MiniGrid renders every view live
+    live = np.stack([env.reset(seed=0, options={"state": s})[0] for s in be.mdp.states])
+    np.testing.assert_allclose(table, be.algo.action_probs(policies["a"].params, live), atol=1e-5)
+    assert len(images) > 128  # table() ran the CNN in two batches of 128, the second one padded
+    # a vision policy cannot tell states apart that look alike: equal images, equal rows
+    flat = images.reshape(len(images), -1)
+    _, first, inverse = np.unique(flat, axis=0, return_index=True, return_inverse=True)
+    assert len(first) < len(images)
+    np.testing.assert_allclose(table, table[first[inverse.ravel()]], atol=1e-6)
+    assert not np.allclose(table, 1 / 3, atol=1e-3)  # it learned something
+
+    # Theorem 1 on the composition of the two vision policies, route a -> b
+    sigma = {n: be.exact(n, policies.get(n)).infimum for n in be.spec.names}
+    assert sigma["a"] > 0.2 and sigma["b"] > 0.2
+    hlm = build_hlm(be.spec.with_estimates(sigma))
+    plan = max_reach(hlm, hlm.lower)
+    assert plan.value > 0
+    comp = be.composite(hlm, plan.policy, policies, 200, seed=0)
+    assert comp["exact"] >= plan.value - 1e-9
+    if tuple(plan.path) == ("a", "b"):
+        assert comp["exact"] == pytest.approx(sigma["a"] * sigma["b"], abs=1e-9)  # one entry state each: a product
+
+    # saving and loading a CNN policy gives the same table
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        be.save("a", policies["a"], Path(d) / "a.npz", {})
+        again = be.load("a", Path(d) / "a.npz")
+    np.testing.assert_allclose(be.table("a", again), table, atol=1e-12)
+
+
+def test_sb3_cnn_policy_on_the_same_images():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.vec_env import VecTransposeImage
+
+    from vcrl.learn.sb3 import SB3Trainer
+    from vcrl.verify.exact import subsystem_success
+
+    lay = load_layout(TWO_ROOMS)
+    images = pixel_table(lay, PixelConfig())
+    trainer = SB3Trainer(lambda c: PixelLabyrinthEnv(lay, c, images=images), policy="CnnPolicy", n_envs=2,
+                         n_steps=64, batch_size=64, n_epochs=1)
+    state = trainer.train("a", None, 256, seed=0)
+    assert trainer.steps(state) >= 256
+    assert isinstance(state.model.get_env(), VecTransposeImage)  # HxWxC uint8 -> CxHxW for torch
+    assert state.model.observation_space.shape == (3, 42, 42)
+    extractor = state.model.policy.features_extractor
+    assert type(extractor).__name__ == "NatureCNN" and extractor.features_dim == 512
+    table = trainer.action_probs(state, np.array(images))  # channel-last images, as the environment returns them
+    assert table.shape == (len(lay.states), 3)
+    np.testing.assert_allclose(table.sum(axis=1), 1.0, atol=1e-12)
+    result = subsystem_success(tabular_model(lay), lay.subsystem("a"), table)
+    assert 0.0 <= result.infimum <= 1.0
+
+
+def test_run_configuration_with_pixels():
+    from vcrl import experiment
+    from vcrl.experiment import ConfigError
+
+    cfg = experiment.resolve("labyrinth-pixels", {}, 0, None)
+    assert cfg["preset"] == "labyrinth-pixels" and cfg["layout"]["name"] == "labyrinth"
+    assert cfg["env"] == {"observation": "pixels", "pixels": {"tile_size": 6, "view_size": 7, "see_through_walls": False}}
+    assert cfg["ppo"]["network"] == "cnn"
+    assert experiment.default_out(cfg).name.startswith("labyrinth-pixels-seed0-")
+    backend, _ = experiment.build(yaml.safe_load(yaml.safe_dump(cfg)))  # as read back from config.yaml
+    assert backend.observation == "pixels" and backend.pixel_config == PixelConfig()
+
+    paper = experiment.resolve("labyrinth-pixels", {"env": {"pixels": {"tile_size": 20}}}, 0, None)
+    assert paper["env"]["pixels"]["tile_size"] == 20
+    user = experiment.with_env({}, None, 8)
+    assert experiment.resolve(TWO_ROOMS, user, 0, None)["env"]["pixels"]["tile_size"] == 8
+    assert experiment.resolve("labyrinth", {}, 0, None)["ppo"]["network"] == "mlp"
+    for bad, msg in [
+        ({"env": {"observation": "pixels", "pixels": {"tile_size": 5}}}, "too small for the Nature CNN"),
+        ({"env": {"observation": "pixels", "pixels": {"zoom": 2}}}, "unknown pixels settings"),
+        ({"env": {"observation": "pixels"}, "ppo": {"network": "mlp"}}, "need ppo network: cnn"),
+        ({"env": {"pixels": {"tile_size": 6}}}, "need env observation: pixels"),
+        ({"ppo": {"network": "cnn"}}, "needs image observations"),
+    ]:
+        with pytest.raises(ConfigError, match=msg):
+            experiment.resolve(TWO_ROOMS, bad, 0, None)
+
+
+def test_cli_run_with_image_observations(tmp_path, jax_cache):  # noqa: F811
+    config = tmp_path / "small.yaml"
+    config.write_text(yaml.safe_dump({"ppo": SMALL_PPO, "loop": {"n_train": 2048, "n_max": 2048, "rollouts": 100,
+                                                                   "estimate_rollouts": 100}}))
+    out = tmp_path / "run"
+    r = run_vcrl("run", TWO_ROOMS, "--tile-size", "6", "--config", config, "--out", out, "--json", env=jax_cache)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["status"] in ("satisfied", "infeasible", "budget_exhausted")
+    assert summary["exact_success"] >= summary["guaranteed_success"] - 1e-9  # Theorem 1
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert saved["env"]["observation"] == "pixels" and saved["ppo"]["network"] == "cnn"
+    assert (out / "plots" / "views.png").is_file()
+    assert "Egocentric image observations" in (out / "report.html").read_text()
+    v = run_vcrl("verify", out, "--json", env=jax_cache)  # rebuilt from config.yaml: the same vision policies
+    assert v.returncode == 0, v.stderr
+    ver = json.loads(v.stdout)
+    assert ver["theorem1_holds"]
+    for s in ver["subsystems"].values():
+        if s["trained"]:
+            assert s["exact"] == pytest.approx(s["recorded_exact"], abs=1e-6)
