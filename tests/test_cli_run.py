@@ -77,11 +77,8 @@ BAD_CONFIGS = [
     ({"trainer": "sac"}, "sac"),
     ({"env": {"observation": "telepathy"}}, "telepathy"),
     ([1, 2, 3], "must be a mapping"),
-    pytest.param(
-        {"ppo": {"n_envs": 2.0}}, "n_envs",
-        marks=pytest.mark.xfail(strict=True, raises=TypeError,
-                                reason="PPOConfig accepts floats for integer fields; JAX fails later with a traceback"),
-    ),
+    ({"ppo": {"n_envs": 2.0}}, "n_envs"),
+    ({"ppo": {"n_epochs": True}}, "n_epochs"),
 ]
 
 
@@ -91,7 +88,7 @@ def test_bad_config_values(tmp_path, config, needle):
     out = tmp_path / "run"
     # the oracle trainer, so that a value that wrongly passes costs a second, not a PPO run
     # (except where the trainer is what is tested: the trainer key, and PPO's own failure)
-    ppo_only = isinstance(config, dict) and ("trainer" in config or config.get("ppo") == {"n_envs": 2.0})
+    ppo_only = isinstance(config, dict) and "trainer" in config
     trainer = [] if ppo_only else ["--trainer", "optimal"]
     rc, stdout, stderr = main_inprocess("run", TWO_ROOMS, *trainer, "--config", cfg, "--out", out, "--json", "--no-report")
     assert_one_line_error(rc, stdout, stderr, needle)
