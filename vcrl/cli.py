@@ -26,7 +26,7 @@ class _Parser(argparse.ArgumentParser):
 
 def write_atomic(path: str | Path, text: str) -> None:
     """Atomic write (see vcrl.rundir.write_atomic); any failure becomes one line and exit status 2."""
-    from vcrl.rundir import write_atomic as _write
+    from vcrl.atomic import write_atomic as _write
 
     path = Path(path)
     if path.is_dir():

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import yaml
 
-from vcrl.rundir import write_atomic
+from vcrl.atomic import write_atomic
 
 
 def _load(run: Path) -> tuple[dict, list[dict], dict]:

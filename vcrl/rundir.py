@@ -16,32 +16,15 @@ refers to them, so a checkpoint never points at a half-written policy.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import yaml
 
+from vcrl.atomic import write_atomic
+
 
 class RunDirError(ValueError):
     """The directory is not a run, or cannot hold a new one."""
-
-
-def write_atomic(path: str | Path, data: str | bytes) -> None:
-    """Write to a temporary file beside `path`, fsync, then rename over `path`."""
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise OSError(f"directory {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb" if isinstance(data, bytes) else "w") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _json(obj) -> str:

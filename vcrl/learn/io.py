@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -33,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from vcrl import __version__
+from vcrl.atomic import write_atomic
 
 FORMAT = "vcrl-policy"
 FORMAT_VERSION = 1
@@ -68,16 +67,19 @@ def save_policy(path: str | Path, state: Any, *, subsystem: dict, steps: int, al
     arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.getvalue())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, buf.getvalue())
+
+
+def check_header(meta, where, fmt: str = FORMAT, version: int = FORMAT_VERSION, what: str = "policy") -> dict:
+    """Check a policy file's format name and version; raise PolicyFileError naming `where` otherwise."""
+    if not isinstance(meta, dict) or meta.get("format") != fmt:
+        raise PolicyFileError(f"{where} is not a vcrl {what} file")
+    if meta.get("format_version") != version:
+        raise PolicyFileError(
+            f"{where} has {what} format version {meta.get('format_version')} (written by vcrl "
+            f"{meta.get('vcrl_version')}); this vcrl {__version__} reads version {version}"
+        )
+    return meta
 
 
 def read_metadata(path: str | Path) -> dict:
@@ -95,14 +97,7 @@ def _read(path: str | Path) -> tuple[dict, Any]:
         raise PolicyFileError(f"policy file not found: {path}") from None
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, UnicodeDecodeError, EOFError) as exc:
         raise PolicyFileError(f"{path} is not a readable vcrl policy file ({type(exc).__name__})") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise PolicyFileError(f"{path} is not a vcrl policy file")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise PolicyFileError(
-            f"{path} has policy format version {meta.get('format_version')} (written by vcrl "
-            f"{meta.get('vcrl_version')}); this vcrl {__version__} reads version {FORMAT_VERSION}"
-        )
-    return meta, data
+    return check_header(meta, path), data
 
 
 def load_policy(path: str | Path, template: Any) -> tuple[Any, dict]:
