@@ -133,8 +133,8 @@ def test_estimate_from_counts_targets_the_worst_state():
     est = estimate_from_counts([290, 240, 299], [300, 300, 300], confidence=0.95, steps=1234)
     assert isinstance(est, Estimate)
     assert est.mean == pytest.approx(829 / 900) and est.worst_mean == pytest.approx(0.8)
-    per_state = 1 - 0.05 / 3
-    assert est.lower_bound == pytest.approx(clopper_pearson_lower(240, 300, per_state))
+    # the bound of the worst state alone covers the infimum, so no split across states is needed
+    assert est.lower_bound == pytest.approx(clopper_pearson_lower(240, 300, 0.95))
     assert est.lower_bound < est.worst_mean < est.mean
     assert (est.rollouts, est.steps, est.successes, est.trials, est.confidence) == (900, 1234, (290, 240, 299), (300,) * 3, 0.95)
     assert set(est.to_dict()) >= {"mean", "worst_mean", "lower_bound", "confidence", "rollouts", "steps"}

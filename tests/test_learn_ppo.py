@@ -136,6 +136,7 @@ def test_whole_rollouts_and_at_least_one():
     s = ALGO.init(je.make_params(LAYOUT, "c0"), seed=3)
     params = je.make_params(LAYOUT, "c0")
     assert int(ALGO.train(s, params, 1).steps) == 512
+    assert ALGO.train(s, params, 0) is s  # nothing asked, nothing trained
     assert int(ALGO.train(s, params, 513).steps) == 1024
 
 

@@ -74,7 +74,7 @@ class PPOConfig:
         for name in ("n_envs", "n_steps", "minibatch_size", "n_epochs"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+                raise ValueError(f"{name} must be positive (an integer), got {v!r}")
         for name in ("gamma", "gae_lambda", "clip", "ent_coef", "vf_coef", "learning_rate", "max_grad_norm", "adam_eps"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or v < 0:
@@ -95,9 +95,7 @@ class PPOConfig:
             raise ValueError(f"vf_coef must be non-negative, got {self.vf_coef!r}")
         if self.network not in ("mlp", "cnn"):
             raise ValueError(f"unknown network {self.network!r}; use 'mlp' or 'cnn'")
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
-        if any(h <= 0 for h in self.hidden):
-            raise ValueError(f"hidden layer sizes must be positive, got {self.hidden}")
+        object.__setattr__(self, "hidden", tuple(self.hidden))
 
     @property
     def rollout_size(self) -> int:
@@ -268,7 +266,9 @@ class PPO:
         return _init_fn(self)(env_params, jax.random.PRNGKey(seed))
 
     def train(self, state: PPOState, env_params, n_steps: int, callback: Callable | None = None) -> PPOState:
-        """Continue training for at least `n_steps` environment steps (whole rollouts)."""
+        """Continue training for at least `n_steps` environment steps (whole rollouts; 0 trains nothing)."""
+        if n_steps <= 0:
+            return state
         update = _update_fn(self)
         n_updates = max(1, math.ceil(n_steps / self.config.rollout_size))
         for i in range(n_updates):

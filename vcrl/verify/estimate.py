@@ -9,9 +9,11 @@ Confidence is split by a union bound (Bonferroni), documented here once:
   the spec: each subsystem's estimate holds with confidence 1 - alpha / N
   (`subsystem_confidence`), so all estimates hold together with 1 - alpha and
   the HLM value computed from them lower-bounds every meta-policy's success;
-- within a subsystem, its alpha / N is split evenly across its |I_c| entry
-  states: each per-state bound is a one-sided Clopper-Pearson bound at
-  confidence 1 - alpha / (N |I_c|).
+- within a subsystem no further split is needed for the infimum: with s* an
+  entry state attaining inf_s sigma_c(s), P(min_s L_s > sigma_c(s*)) <=
+  P(L_{s*} > sigma_c(s*)) <= alpha / N, so each per-state one-sided
+  Clopper-Pearson bound L_s uses the subsystem's confidence 1 - alpha / N and
+  the subsystem's bound is min_s L_s.
 Each estimate uses fresh rollouts, so a bound is valid for the policy it was
 computed for; the ICRL loop reports the guarantee of its last estimates.
 """
@@ -52,8 +54,8 @@ class Estimate:
 
     `mean` is the paper's estimate (successes over all rollouts from entry
     states drawn uniformly); `worst_mean` the smallest per-state frequency;
-    `lower_bound` the smallest per-state Clopper-Pearson bound, valid with
-    probability >= `confidence` for all entry states together.
+    `lower_bound` the smallest per-state Clopper-Pearson bound, a lower bound
+    on inf_s sigma_c(s) with probability >= `confidence`.
     """
 
     mean: float
@@ -77,11 +79,10 @@ class Estimate:
 
 
 def estimate_from_counts(successes, trials, confidence: float, steps: int = 0) -> Estimate:
-    """Combine per-entry-state counts into an Estimate, splitting 1 - confidence across the states."""
+    """Combine per-entry-state counts into an Estimate whose bound covers inf_s sigma_c(s) (see above)."""
     k = np.asarray(successes, dtype=np.int64)
     n = np.asarray(trials, dtype=np.int64)
-    per_state = 1.0 - (1.0 - confidence) / len(k)
-    lower = np.atleast_1d(clopper_pearson_lower(k, n, per_state))
+    lower = np.atleast_1d(clopper_pearson_lower(k, n, confidence))
     return Estimate(
         mean=float(k.sum() / n.sum()),
         worst_mean=float(np.min(k / n)),
