@@ -300,7 +300,11 @@ def jax_cache(request) -> dict:
     of the code only adds entries).
     """
     return {
-        "JAX_COMPILATION_CACHE_DIR": str(request.config.cache.mkdir("jax-compilation-cache")),
+        "JAX_COMPILATION_CACHE_DIR": str(
+            request.config.cache.mkdir("jax-compilation-cache")
+            if getattr(request.config, "cache", None) is not None  # absent under -p no:cacheprovider
+            else request.getfixturevalue("tmp_path_factory").mktemp("jax-compilation-cache")
+        ),
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
         "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
     }

@@ -200,7 +200,7 @@ def test_resume_after_random_sigkills_equals_uninterrupted(labyrinth_run, tmp_pa
         deadline = time.monotonic() + 60
         while not (out / "config.yaml").exists() and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.01)
-        time.sleep(rng.uniform(0.0, 2.0))
+        time.sleep(rng.uniform(0.0, 0.5))  # the oracle's whole loop takes about a second
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
             kills += 1
