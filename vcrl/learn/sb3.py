@@ -65,9 +65,7 @@ import functools
 import hashlib
 import io
 import json
-import os
 import random
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,7 +74,8 @@ from typing import Any
 import numpy as np
 
 from vcrl import __version__
-from vcrl.learn.io import PolicyFileError
+from vcrl.atomic import write_atomic
+from vcrl.learn.io import PolicyFileError, check_header
 
 FORMAT = "vcrl-sb3-policy"
 FORMAT_VERSION = 1
@@ -140,19 +139,6 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, type):
         return f"{value.__module__}.{value.__qualname__}"
     return repr(value)
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def policy_paths(path: str | Path) -> tuple[Path, Path]:
@@ -343,8 +329,8 @@ class SB3Trainer:
             "sha256": hashlib.sha256(data).hexdigest(),
             "extra": _jsonable(extra or {}),
         }
-        _write_atomic(zip_path, data)
-        _write_atomic(meta_path, (json.dumps(meta, indent=2) + "\n").encode())
+        write_atomic(zip_path, data)
+        write_atomic(meta_path, (json.dumps(meta, indent=2) + "\n").encode())
         return zip_path, meta_path
 
     def read_metadata(self, path: str | Path) -> dict:
@@ -356,14 +342,7 @@ class SB3Trainer:
             raise PolicyFileError(f"policy metadata not found: {meta_path}") from None
         except (OSError, ValueError, UnicodeDecodeError) as exc:
             raise PolicyFileError(f"{meta_path} is not a readable vcrl SB3 sidecar ({type(exc).__name__})") from None
-        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise PolicyFileError(f"{meta_path} is not a vcrl SB3 policy sidecar")
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise PolicyFileError(
-                f"{meta_path} has SB3 policy format version {meta.get('format_version')} (written by vcrl "
-                f"{meta.get('vcrl_version')}); this vcrl {__version__} reads version {FORMAT_VERSION}"
-            )
-        return meta
+        return check_header(meta, meta_path, FORMAT, FORMAT_VERSION, what="SB3 policy sidecar")
 
     def load(self, path: str | Path, subsystem: str | None = None) -> SB3State:
         """Read a saved policy; its environments are fresh copies of make_env(subsystem)."""
