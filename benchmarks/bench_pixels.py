@@ -6,11 +6,12 @@
     20 -> 140 x 140, the paper's):
     - vcrl: JAX PPO, images by lookup in the per-state table (vcrl.envs.pixels),
       convolutions as patches + matmul (vcrl.learn.ppo.valid_conv);
-    - vcrl-xla-conv (tile 6 only): the same with flax's nn.Conv, i.e. XLA's CPU
+    - vcrl-xla-conv (tiles 6 and 20): the same with flax's nn.Conv, i.e. XLA's CPU
       convolution, to show why valid_conv is used;
     - SB3: Stable-Baselines3 PPO with CnnPolicy (its NatureCNN, VecTransposeImage)
       through vcrl's SB3 adapter, on the same images (PixelLabyrinthEnv with the
-      same table), DummyVecEnv of 8, torch on one thread (the adapter's default).
+      same table), DummyVecEnv of 8, torch on one thread (the adapter's default)
+      and, at tile 6, on two.
     Environment steps per wall-clock second after the compile / warm-up, and per
     CPU-second (a proxy for an idle machine when other jobs share the cores).
     Each measurement runs alone in a fresh child process.
@@ -82,7 +83,7 @@ def _vcrl_child(tile: int, steps: int, xla_conv: bool, q) -> None:
            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
 
 
-def _sb3_child(tile: int, steps: int, q) -> None:
+def _sb3_child(tile: int, steps: int, threads: int, q) -> None:
     from vcrl.envs.layout import load_layout
     from vcrl.envs.pixels import PixelConfig, PixelLabyrinthEnv, pixel_table
     from vcrl.learn.sb3 import SB3Trainer
@@ -90,7 +91,8 @@ def _sb3_child(tile: int, steps: int, q) -> None:
     lay = load_layout("labyrinth")
     cfg = PixelConfig(tile_size=tile)
     images = pixel_table(lay, cfg)
-    trainer = SB3Trainer(lambda c: PixelLabyrinthEnv(lay, c, pixels=cfg, images=images), policy="CnnPolicy")
+    trainer = SB3Trainer(lambda c: PixelLabyrinthEnv(lay, c, pixels=cfg, images=images), policy="CnnPolicy",
+                         torch_threads=threads)
     state = trainer.train("c4", None, 512, seed=0)  # warm-up
     t0, c0 = time.perf_counter(), time.process_time()
     state = trainer.train("c4", state, steps, seed=0)
@@ -163,16 +165,18 @@ def main() -> None:
         for tile in args.tiles:
             n = args.steps if tile < 16 else max(512, args.steps // 4)
             runs = [("vcrl", _vcrl_child, (tile, n, False))]
-            if tile == 6:
+            if tile in (6, 20):
                 runs.append(("vcrl-xla-conv", _vcrl_child, (tile, max(512, n // 4), True)))
             if not args.no_sb3:
-                runs.append(("SB3 CnnPolicy", _sb3_child, (tile, n if tile < 16 else max(512, n // 2))))
+                for threads in (1, 2) if tile == 6 else (1,):
+                    runs.append((f"SB3 CnnPolicy, {threads} thread{'s' * (threads > 1)}", _sb3_child,
+                                 (tile, n if tile < 16 else max(512, n // 2), threads)))
             for name, fn, a in runs:
                 res = _spawn(fn, *a)
                 res.update(trainer=name, tile=tile, side=7 * tile)
                 raw["throughput"].append(res)
                 rows.append(res)
-                print(f"  {name:14s} tile {tile:2d}: {res['sps']:7.0f} steps/s  ({res['cpu_sps']:.0f} per CPU-s)", file=sys.stderr, flush=True)
+                print(f"  {name:26s} tile {tile:2d}: {res['sps']:7.0f} steps/s  ({res['cpu_sps']:.0f} per CPU-s)", file=sys.stderr, flush=True)
     if not args.no_e2e:
         out = args.e2e_dir or REPO / "runs" / f"bench-pixels-seed{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
         print(f"  end to end: vcrl run labyrinth-pixels --seed {args.seed} --out {out} ...", file=sys.stderr, flush=True)
