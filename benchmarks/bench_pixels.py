@@ -6,7 +6,7 @@
     20 -> 140 x 140, the paper's):
     - vcrl: JAX PPO, images by lookup in the per-state table (vcrl.envs.pixels),
       convolutions as patches + matmul (vcrl.learn.ppo.valid_conv);
-    - vcrl-xla-conv (tiles 6 and 20): the same with flax's nn.Conv, i.e. XLA's CPU
+    - vcrl-xla-conv (tile 6; at tile 20 it did not finish 512 steps in 15 minutes): the same with flax's nn.Conv, i.e. XLA's CPU
       convolution, to show why valid_conv is used;
     - SB3: Stable-Baselines3 PPO with CnnPolicy (its NatureCNN, VecTransposeImage)
       through vcrl's SB3 adapter, on the same images (PixelLabyrinthEnv with the
@@ -165,7 +165,7 @@ def main() -> None:
         for tile in args.tiles:
             n = args.steps if tile < 16 else max(512, args.steps // 4)
             runs = [("vcrl", _vcrl_child, (tile, n, False))]
-            if tile in (6, 20):
+            if tile == 6:
                 runs.append(("vcrl-xla-conv", _vcrl_child, (tile, max(512, n // 4), True)))
             if not args.no_sb3:
                 for threads in (1, 2) if tile == 6 else (1,):

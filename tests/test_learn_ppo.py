@@ -199,6 +199,30 @@ def test_config_defaults_are_the_papers():
     assert PPOConfig(hidden=[32, 32]).hidden == (32, 32)
 
 
+
+def test_zero_value_head_leaves_the_policy_alone_until_the_first_reward():
+    """Default value_head_gain 0: V = 0 at init, so a rollout without reward changes nothing; SB3's gain 1 does.
+
+    This is why the default differs from SB3's: with gain 1 the random initial V acts as a random
+    shaping potential, and PPO (entropy 0) turns deterministic before it ever sees the exit.
+    """
+    no_exit = dataclasses.replace(je.make_params(LAYOUT, "c4"), exit_mask=jnp.zeros_like(je.make_params(LAYOUT, "c4").exit_mask))
+    feats = jnp.arange(MDP.n_states, dtype=jnp.int32)
+    changed = {}
+    for gain in (0.0, 1.0):
+        algo = PPO(ENV, PPOConfig(value_head_gain=gain, n_epochs=2))
+        state = algo.init(no_exit, 3)
+        values = algo.network.apply(state.params, feats)[1]
+        assert (np.abs(np.asarray(values)).max() == 0.0) == (gain == 0.0)
+        after = algo.train(state, no_exit, 512)
+        diff = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), state.params, after.params)
+        changed[gain] = max(jax.tree.leaves(diff))
+    assert changed[0.0] == 0.0
+    assert changed[1.0] > 1e-6
+    with pytest.raises(ValueError, match="value_head_gain"):
+        PPOConfig(value_head_gain=-1.0)
+
+
 # ---------------------------------------------------------------- continuous actions
 
 

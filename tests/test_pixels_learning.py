@@ -153,3 +153,12 @@ def test_cli_run_with_image_observations(tmp_path, jax_cache):  # noqa: F811
     for s in ver["subsystems"].values():
         if s["trained"]:
             assert s["exact"] == pytest.approx(s["recorded_exact"], abs=1e-6)
+
+
+def test_monolithic_baseline_with_image_observations():
+    from vcrl import experiment
+
+    user = {"env": {"observation": "pixels"}, "ppo": SMALL_PPO, "loop": {"n_train": 1024}}
+    out = experiment.monolithic(TWO_ROOMS, user, 0, 2048, None)
+    assert out["total_steps"] == 2048 and len(out["curve"]) == 2
+    assert 0.0 <= out["exact_success"] <= 1.0 and out["status"] in ("satisfied", "budget_exhausted")

@@ -246,18 +246,25 @@ def monolithic(layout: str, user: dict, seed: int, max_steps: int, delta: float 
 
     t0 = time.perf_counter()
     config = resolve(layout, user, seed, delta)
-    lay = load_layout(layout)
+    lay = load_layout(PRESETS[layout][0] if config.get("preset") else layout)
     ppo = dict(config["ppo"])
     ppo["hidden"] = tuple(ppo["hidden"])
     backend = LabyrinthBackend(lay, ppo=ppo, **config["env"])
     params = je.make_params(lay, None)
+    if backend.observation == "pixels":  # egocentric images by lookup, as in the ICRL backend
+        from vcrl.envs.pixels import PixelParams, batched_action_probs
+
+        params = PixelParams(params, backend.features)
     d = config["loop"]["delta"] if config["loop"]["delta"] is not None else lay.delta
     chunk = config["loop"]["n_train"]
     state = backend.algo.init(params, seed)
     success, curve = 0.0, []
     while int(state.steps) < max_steps:
         state = backend.algo.train(state, params, min(chunk, max_steps - int(state.steps)))
-        table = backend.algo.action_probs(state.params, backend.features)
+        if backend.observation == "pixels":
+            table = batched_action_probs(backend.algo, state.params, backend.features)
+        else:
+            table = backend.algo.action_probs(state.params, backend.features)
         success = subtask_success(backend.mdp, table, {lay.initial_state}, lay.target, lay.task_horizon).infimum
         curve.append((int(state.steps), success))
         if on_event:

@@ -28,7 +28,8 @@ from vcrl.verify.estimate import Estimate, estimate_from_counts, split_rollouts 
 TRAINERS = ("ppo", "optimal")
 # Fully observable network inputs: the one-hot of the tabular state (what SB3 feeds an MLP for a
 # Discrete observation space), or one-hot x, y and d concatenated.  With the factored "xyd" input
-# PPO plateaus on c1 at ~0.95 exact success; with "index" it reaches 1.0 within 50k steps.
+# PPO plateaus on c1 at ~0.95 exact success; with "index" it reaches 1.0 within 50k steps (both
+# measured with SB3's value-head gain 1.0, before vcrl's default became 0.0).
 # "pixels": the agent's egocentric RGB view rendered by MiniGrid (vcrl.envs.pixels; the paper's Section 6.2),
 # looked up per state, with the Nature CNN; the policy table applies the CNN to every state's image.
 OBSERVATIONS = ("index", "xyd", "pixels")

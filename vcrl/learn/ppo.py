@@ -69,13 +69,21 @@ class PPOConfig:
     hidden: tuple[int, ...] = (64, 64)
     normalize_advantage: bool = True
     network: str = "mlp"  # "mlp" or "cnn" (Nature-DQN torso for image features)
+    # Orthogonal gain of the value head's initial weights.  SB3 uses 1.0; vcrl's default 0.0 starts
+    # with V = 0, so that under a sparse reward every advantage is 0 until the first success.  With
+    # 1.0 the random initial V acts as a random shaping potential: PPO (entropy 0) follows it, turns
+    # deterministic before it ever reaches the exit, and never recovers (labyrinth, T_c = 100,
+    # 50k steps: collapse on 3 of 10 c3/c4 runs with 1.0, on 0 of 10 with 0.0; benchmarks/bench_ppo.py).
+    value_head_gain: float = 0.0
 
     def __post_init__(self):
         for name in ("n_envs", "n_steps", "minibatch_size", "n_epochs"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
                 raise ValueError(f"{name} must be positive (an integer), got {v!r}")
-        for name in ("gamma", "gae_lambda", "clip", "ent_coef", "vf_coef", "learning_rate", "max_grad_norm", "adam_eps"):
+        for name in (
+            "gamma", "gae_lambda", "clip", "ent_coef", "vf_coef", "learning_rate", "max_grad_norm", "adam_eps", "value_head_gain"
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or v < 0:
                 raise ValueError(f"{name} must be a non-negative number, got {v!r}")
@@ -185,6 +193,7 @@ class ActorCritic(nn.Module):
     continuous: bool = False
     network: str = "mlp"
     n_categories: int = 0  # > 0: x is an integer index, one-hot encoded by the first layer
+    value_gain: float = 0.0  # orthogonal gain of the value head (0: zero-initialised)
 
     @nn.compact
     def __call__(self, x):
@@ -199,7 +208,7 @@ class ActorCritic(nn.Module):
                 layer = OneHotDense(h, self.n_categories) if i == 0 and self.n_categories else _dense(h, math.sqrt(2))
                 vf = nn.tanh(layer(vf))
         out = _dense(self.n_out, 0.01)(pi)
-        value = _dense(1, 1.0)(vf)[..., 0]
+        value = _dense(1, self.value_gain)(vf)[..., 0]
         if self.continuous:
             log_std = self.param("log_std", nn.initializers.zeros, (self.n_out,))
             return (out, jnp.broadcast_to(log_std, out.shape)), value
@@ -255,7 +264,7 @@ class PPO:
     def network(self) -> ActorCritic:
         c = self.config
         n_out = self.env.action_dim if self.continuous else self.env.n_actions
-        return ActorCritic(n_out, c.hidden, self.continuous, c.network, self.env.n_categories)
+        return ActorCritic(n_out, c.hidden, self.continuous, c.network, self.env.n_categories, c.value_head_gain)
 
     def optimizer(self) -> optax.GradientTransformation:
         c = self.config
