@@ -20,12 +20,12 @@ minibatch 64, 10 epochs, lr 2.5e-4, gamma 0.99, GAE 0.95, clip 0.2, entropy
     process that does nothing else;
 (d) learning: exact success (subtask_success on the policy's action table over
     all 1600 states) after each checkpoint (25k, 50k and 200k steps), over
-    `--seeds` seeds, on a subsystem that learns.  c4 is almost never learned
-    within 300k steps by either trainer at T_c = 100; the default is c5
-    (uniform-policy success 0.020).  With `--observation xyd`, c5 is bimodal
-    for both trainers (a seed that sees almost no success in its first ~100
-    episodes collapses to a policy that never succeeds: vcrl 2 of 8 seeds,
-    SB3 2 of 4, at 25k steps), so compare on c2 there (`--learn-subsystem c2`).
+    `--seeds` seeds, on a subsystem that learns (default c5, uniform-policy
+    success 0.020).  With the index input vcrl runs twice: its default lazy
+    Adam on the lookup layer, and dense Adam (`sparse_updates: false`, SB3's
+    optimiser semantics).  With `--observation xyd`, c5 was bimodal for both
+    trainers when vcrl used SB3's value-head gain 1.0 (vcrl 2 of 8 seeds, SB3 2
+    of 4 collapsed at 25k steps); compare on c2 there (`--learn-subsystem c2`).
 
 Every measurement runs in a fresh child process, one at a time; torch uses one
 thread.  Prints a markdown table.
@@ -56,8 +56,8 @@ def _rss_mb() -> float:
 # ---------------------------------------------------------------- children
 
 
-def _vcrl_setup(subsystem: str, observation: str):
-    """vcrl's PPO on the JAX environment, built as the labyrinth backend builds it."""
+def _vcrl_setup(subsystem: str, observation: str, ppo: dict | None = None):
+    """vcrl's PPO on the JAX environment, built as the labyrinth backend builds it (`ppo`: PPOConfig overrides)."""
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     import jax.numpy as jnp
 
@@ -78,13 +78,13 @@ def _vcrl_setup(subsystem: str, observation: str):
     else:
         st = jnp.asarray(mdp.states, dtype=jnp.int32)
         feats = je.onehot(je.EnvState(st[:, 0], st[:, 1], st[:, 2], jnp.zeros(len(st), jnp.int32)), params)
-    return PPO(env, PPOConfig()), params, layout, mdp, feats
+    return PPO(env, PPOConfig(**(ppo or {}))), params, layout, mdp, feats
 
 
-def _vcrl_throughput(subsystem: str, observation: str, steps: int, repeats: int, queue) -> None:
+def _vcrl_throughput(subsystem: str, observation: str, steps: int, repeats: int, ppo: dict | None, queue) -> None:
     import jax
 
-    algo, params, *_ = _vcrl_setup(subsystem, observation)
+    algo, params, *_ = _vcrl_setup(subsystem, observation, ppo)
     t0 = time.perf_counter()
     state = jax.block_until_ready(algo.init(params, 0))
     t_init = time.perf_counter() - t0
@@ -139,10 +139,10 @@ def _sb3_throughput(subsystem: str, observation: str, steps: int, repeats: int, 
     queue.put({"rates": rates, "rss_mb": _rss_mb()})
 
 
-def _vcrl_learning(subsystem: str, observation: str, seeds: list[int], checkpoints: list[int], queue) -> None:
+def _vcrl_learning(subsystem: str, observation: str, seeds: list[int], checkpoints: list[int], ppo: dict | None, queue) -> None:
     from vcrl.verify.exact import subtask_success
 
-    algo, params, layout, mdp, feats = _vcrl_setup(subsystem, observation)
+    algo, params, layout, mdp, feats = _vcrl_setup(subsystem, observation, ppo)
     c = layout.subsystem(subsystem)
     out, t0 = {n: [] for n in checkpoints}, time.perf_counter()
     for seed in seeds:
@@ -222,17 +222,26 @@ def main(argv=None) -> None:
           f"python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}", flush=True)
     t_all = time.perf_counter()
     print(f"observation: {args.observation}", flush=True)
-    jx = _run(_vcrl_throughput, args.subsystem, args.observation, args.steps, args.repeats)
+    dense = {"sparse_updates": False}  # dense Adam on every row of the lookup layer, as SB3 (index input only)
+    jx = _run(_vcrl_throughput, args.subsystem, args.observation, args.steps, args.repeats, None)
     print(f"vcrl throughput: {[round(r) for r in jx['rates']]} steps/s", flush=True)
+    jd = None
+    if args.observation == "index":
+        jd = _run(_vcrl_throughput, args.subsystem, args.observation, args.steps, args.repeats, dense)
+        print(f"vcrl dense-Adam throughput: {[round(r) for r in jd['rates']]} steps/s", flush=True)
     sb = _run(_sb3_throughput, args.subsystem, args.observation, args.steps, args.repeats)
     print(f"SB3 throughput: {[round(r) for r in sb['rates']]} steps/s", flush=True)
     learn = None
     if not args.no_learning:
-        lj = _run(_vcrl_learning, args.learn_subsystem, args.observation, seeds, checkpoints)
+        lj = _run(_vcrl_learning, args.learn_subsystem, args.observation, seeds, checkpoints, None)
         print(f"vcrl learning ({lj['wall_s']:.0f} s): {lj['success']}", flush=True)
+        ld = None
+        if jd is not None:
+            ld = _run(_vcrl_learning, args.learn_subsystem, args.observation, seeds, checkpoints, dense)
+            print(f"vcrl dense-Adam learning ({ld['wall_s']:.0f} s): {ld['success']}", flush=True)
         ls = _run(_sb3_learning, args.learn_subsystem, args.observation, seeds, checkpoints)
         print(f"SB3 learning ({ls['wall_s']:.0f} s): {ls['success']}", flush=True)
-        learn = (lj, ls)
+        learn = (lj, ld, ls)
 
     rj, rs = statistics.median(jx["rates"]), statistics.median(sb["rates"])
     ratio = rj / rs
@@ -241,15 +250,21 @@ def main(argv=None) -> None:
     print("|---|---|---|---|")
     print(f"| throughput on {args.subsystem}, steps/s (median of {args.repeats} x {args.steps:,}) "
           f"| {rj:,.0f} | {rs:,.0f} | {ratio:.1f}x |")
+    if jd is not None:
+        rd = statistics.median(jd["rates"])
+        print(f"| throughput, vcrl with dense Adam (sparse_updates: false) | {rd:,.0f} | {rs:,.0f} | {rd / rs:.1f}x |")
     print(f"| compile, s (init + first update) | {jx['compile_s']:.1f} | none | |")
     print(f"| peak memory (ru_maxrss), MB | {jx['rss_mb']:.0f} | {sb['rss_mb']:.0f} | {jx['rss_mb'] / sb['rss_mb']:.2f} |")
     if learn:
-        lj, ls = learn
-        for n in checkpoints:
-            a, b = lj["success"][n], ls["success"][n]
-            print(f"| exact success of {args.learn_subsystem} after {n:,} steps ({len(seeds)} seeds; seeds > 0.5) "
-                  f"| {_mean_std(a)} ({sum(x > 0.5 for x in a)}/{len(a)}) "
-                  f"| {_mean_std(b)} ({sum(x > 0.5 for x in b)}/{len(b)}) | {_within_noise(a, b)} |")
+        lj, ld, ls = learn
+        for label, lv in (("", lj), (", vcrl dense Adam", ld)):
+            if lv is None:
+                continue
+            for n in checkpoints:
+                a, b = lv["success"][n], ls["success"][n]
+                print(f"| exact success of {args.learn_subsystem} after {n:,} steps{label} ({len(seeds)} seeds; seeds > 0.5) "
+                      f"| {_mean_std(a)} ({sum(x > 0.5 for x in a)}/{len(a)}) "
+                      f"| {_mean_std(b)} ({sum(x > 0.5 for x in b)}/{len(b)}) | {_within_noise(a, b)} |")
         print(f"| learning wall time, s ({len(seeds)} seeds x {checkpoints[-1]:,} steps) "
               f"| {lj['wall_s']:.0f} | {ls['wall_s']:.0f} | SB3 takes {ls['wall_s'] / lj['wall_s']:.1f}x as long |")
     print()

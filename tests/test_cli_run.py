@@ -216,6 +216,10 @@ def test_resume_errors(tmp_path, finished):
     rc, out, err = main_inprocess("run")
     assert_one_line_error(rc, out, err, "a layout is needed")
     assert not any(empty.iterdir())
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    rc, out, err = main_inprocess("run", "--resume", run, "--seed", "3", "--delta", "0.1")
+    assert_one_line_error(rc, out, err, "drop --seed, --delta")
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before  # nothing on disk touched
 
 
 def test_resume_with_a_corrupt_checkpoint(tmp_path, finished):

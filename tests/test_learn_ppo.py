@@ -223,6 +223,29 @@ def test_zero_value_head_leaves_the_policy_alone_until_the_first_reward():
         PPOConfig(value_head_gain=-1.0)
 
 
+
+def test_sparse_adam_equals_optax_dense_adam_when_every_step_sees_the_same_states():
+    """Lazy Adam on the lookup layer (the default) against optax's dense Adam as the oracle.
+
+    With one minibatch of the whole rollout, every Adam step sees the same states, so rows outside it
+    have zero gradient and zero moments in both; three steps (bias correction, moment decay, clipping
+    and repeated states summed) must then agree.  With smaller minibatches they differ only in rows
+    that coast on momentum under dense Adam.
+    """
+    params = je.make_params(LAYOUT, "c0")
+    full_batch = {"n_epochs": 3, "minibatch_size": 512, "max_grad_norm": 0.05}  # clipping active
+    after = {}
+    for sparse in (True, False):
+        algo = PPO(ENV, PPOConfig(sparse_updates=sparse, **full_batch))
+        assert algo.sparse == sparse
+        after[sparse] = algo.train(algo.init(params, 5), params, 1024).params
+    for a, b in zip(jax.tree.leaves(after[True]), jax.tree.leaves(after[False]), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-7)
+    assert not PPO(ENV, PPOConfig(network="mlp")).env.n_categories == 0  # the lookup path was exercised
+    with pytest.raises(ValueError, match="sparse_updates"):
+        PPOConfig(sparse_updates="yes")
+
+
 # ---------------------------------------------------------------- continuous actions
 
 

@@ -16,7 +16,6 @@ from conftest import (
     spec_dict,
     sub,
     transition_matrix,
-    reach_probabilities,
 )
 from hypothesis import given, settings
 from hypothesis import strategies as st

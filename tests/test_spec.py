@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 import yaml
@@ -108,6 +109,32 @@ def test_json_numbers_with_exponents_load(tmp_path):
     assert spec.task.delta == 5e-05
     assert spec.subsystem("c0").estimate == 1e-05
     assert spec.subsystem("c1").estimate == 1e-300
+
+
+def test_yaml_exponent_floats_without_a_dot_are_numbers(tmp_path):
+    """YAML 1.2 numbers: `delta: 1e-3` is 0.001, in specs, run configs and layouts alike (PyYAML alone: a string)."""
+    from vcrl import experiment
+    from vcrl.envs.layout import load_layout
+
+    assert yaml.safe_load("x: 1e-3")["x"] == "1e-3"  # the YAML 1.1 behaviour this guards against
+    text = yaml.safe_dump(labyrinth_dict(), sort_keys=False).replace("delta: 0.05", "delta: 5e-2")
+    assert "delta: 5e-2" in text
+    p = tmp_path / "spec.yaml"
+    p.write_text(text)
+    assert load_spec(p).task.delta == 0.05
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text("ppo: {learning_rate: 3E-4}\nloop: {delta: 1e-2, confidence: 9.9e-1}\n")
+    example = Path(__file__).resolve().parent.parent / "examples" / "two-rooms.yaml"
+    resolved = experiment.resolve(str(example), experiment.load_config(cfg), 0, None)
+    assert resolved["ppo"]["learning_rate"] == 3e-4 and resolved["loop"]["delta"] == 0.01
+    assert resolved["loop"]["confidence"] == 0.99
+    lay = tmp_path / "lay.yaml"
+    lay.write_text(example.read_text().replace("probability: 0.1", "probability: 1e-1"))
+    assert load_layout(lay).slip == 0.1
+    from vcrl import yamlio
+
+    assert yamlio.load("names: [c1e2, 1e5x, e5]")["names"] == ["c1e2", "1e5x", "e5"]  # names are untouched
+    assert yamlio.load("x: 1e5")["x"] == 1e5 and isinstance(yamlio.load("n: 10")["n"], int)
 
 
 def test_load_spec_delta_override(tmp_path):

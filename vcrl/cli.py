@@ -184,6 +184,10 @@ def cmd_run(args) -> int:
     if args.resume:
         if args.layout is not None:
             raise UsageError("give either a layout or --resume DIR, not both")
+        fixed = [f"--{k.replace('_', '-')}" for k in ("seed", "out", "delta", "config", "trainer", "observation", "tile_size")
+                 if getattr(args, k) is not None]
+        if fixed:  # a resumed run keeps its recorded configuration, or it would not end as the original
+            raise UsageError(f"--resume continues the run as recorded in its config.yaml; drop {', '.join(fixed)}")
         summary, rundir = experiment.resume(Path(args.resume), _progress_printer(console))
     else:
         if args.layout is None:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import yaml
 
+from vcrl import yamlio
 from vcrl import __version__
 from vcrl.icrl import ICRL, ICRLConfig, LoopState, summary
 from vcrl.rundir import RunDir, RunDirError
@@ -47,7 +48,7 @@ def load_config(path: str | Path | None) -> dict:
     if path is None:
         return {}
     try:
-        data = yaml.safe_load(Path(path).read_text())
+        data = yamlio.load(Path(path).read_text())
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
@@ -140,7 +141,7 @@ def build(config: dict):
     from vcrl.envs.backend import LabyrinthBackend
     from vcrl.envs.layout import layout_from_dict
 
-    lay = layout_from_dict(yaml.safe_load(config["layout"]["text"]), source=config["layout"]["source"])
+    lay = layout_from_dict(yamlio.load(config["layout"]["text"]), source=config["layout"]["source"])
     ppo = dict(config["ppo"])
     ppo["hidden"] = tuple(ppo["hidden"])
     backend = LabyrinthBackend(lay, trainer=config["trainer"], ppo=ppo, **config.get("env", {}))

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import yaml
 
+from vcrl import yamlio
 from vcrl.atomic import write_atomic
 
 
@@ -74,7 +75,7 @@ class RunDir:
 
     def config(self) -> dict:
         try:
-            data = yaml.safe_load((self.path / "config.yaml").read_text())
+            data = yamlio.load((self.path / "config.yaml").read_text())
         except (OSError, yaml.YAMLError) as exc:
             raise RunDirError(f"cannot read {self.path / 'config.yaml'}: {type(exc).__name__}") from None
         if not isinstance(data, dict):

@@ -19,6 +19,8 @@ from typing import Any
 
 import yaml
 
+from vcrl import yamlio
+
 State = Hashable
 
 
@@ -337,7 +339,7 @@ def load_spec(name_or_path: str | Path, delta: float | None = None) -> Spec:
     else:
         return spec_from_dict(data, delta=delta)
     try:
-        data = yaml.safe_load(text)
+        data = yamlio.load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from vcrl import yamlio
 from vcrl.spec import Spec, SpecError, Subsystem, Task, validate
 
 State = tuple[int, int, int]
@@ -471,7 +472,7 @@ def load_layout(name_or_path: str | Path | Layout) -> Layout:
     except (OSError, UnicodeDecodeError) as exc:
         raise LayoutError(f"cannot read layout file {path}: {exc}") from None
     try:
-        data = yaml.safe_load(text)
+        data = yamlio.load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""

@@ -48,6 +48,7 @@ import jax.numpy as jnp  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 from minigrid.minigrid_env import MiniGridEnv  # noqa: E402
 
+from vcrl import yamlio  # noqa: E402
 from vcrl.envs import jax_env as je  # noqa: E402
 from vcrl.envs.layout import Layout, load_layout  # noqa: E402
 from vcrl.envs.minigrid_env import LabyrinthEnv  # noqa: E402
@@ -294,11 +295,9 @@ def route_views(config: dict, route: list[str], path: str | Path, limit: int = 1
     `config` is a run's config.yaml (its layout text and `env.pixels`); with
     no route, every subsystem's entry and exit states are shown (up to `limit`).
     """
-    import yaml
-
     from vcrl.envs.layout import layout_from_dict
 
-    lay = layout_from_dict(yaml.safe_load(config["layout"]["text"]), source=config["layout"]["source"])
+    lay = layout_from_dict(yamlio.load(config["layout"]["text"]), source=config["layout"]["source"])
     cfg = PixelConfig.from_dict((config.get("env") or {}).get("pixels"))
     names = [n for n in route if n in lay.names] or list(lay.names)
     arrows = "ESWN"

@@ -6,7 +6,9 @@ entropy 0, value coefficient 0.5, learning rate 2.5e-4, minibatch 64, 10
 epochs) and Stable-Baselines3's conventions where the paper is silent
 (orthogonal initialisation, Adam eps 1e-5, gradient norm 0.5, advantages
 normalised per minibatch, value loss = MSE, time-outs bootstrapped with the
-value of the final observation).
+value of the final observation).  Two defaults differ from SB3, each with a
+switch back (PPOConfig): a zero-initialised value head (`value_head_gain`),
+and lazy Adam on one-hot lookup layers (`sparse_updates`).
 
 The environment is a `FunctionalEnv` handed in by the caller, so this module
 imports no environment code; its parameters (layout, entry and exit sets,
@@ -15,6 +17,7 @@ horizon) are array data, so one compiled update serves every subsystem.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 
@@ -72,9 +75,16 @@ class PPOConfig:
     # Orthogonal gain of the value head's initial weights.  SB3 uses 1.0; vcrl's default 0.0 starts
     # with V = 0, so that under a sparse reward every advantage is 0 until the first success.  With
     # 1.0 the random initial V acts as a random shaping potential: PPO (entropy 0) follows it, turns
-    # deterministic before it ever reaches the exit, and never recovers (labyrinth, T_c = 100,
-    # 50k steps: collapse on 3 of 10 c3/c4 runs with 1.0, on 0 of 10 with 0.0; benchmarks/bench_ppo.py).
+    # deterministic before it ever reaches the exit, and never recovers.  Measured on the labyrinth
+    # (T_c = 100, c3 and c4, seeds 0-4, 200k steps): with 1.0 c4 seed 0 never succeeded (and in ICRL
+    # seed 0 c3 stayed at 0 for its whole 500k steps); with 0.0 all ten learned within 50k steps.
     value_head_gain: float = 0.0
+    # One-hot (`n_categories`) inputs only: Adam on the lookup layer updates just the rows of the
+    # states in the minibatch (lazy Adam, as TF Addons' LazyAdam and torch's SparseAdam), so a
+    # minibatch step costs O(minibatch) rather than O(states).  False: dense Adam on every row (SB3).
+    # The first step from a fresh state is identical either way; later steps differ only in that
+    # rows absent from a minibatch keep still instead of coasting on their momentum.
+    sparse_updates: bool = True
 
     def __post_init__(self):
         for name in ("n_envs", "n_steps", "minibatch_size", "n_epochs"):
@@ -101,6 +111,8 @@ class PPOConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
         if not self.vf_coef >= 0:
             raise ValueError(f"vf_coef must be non-negative, got {self.vf_coef!r}")
+        if not isinstance(self.sparse_updates, bool):
+            raise ValueError(f"sparse_updates must be true or false, got {self.sparse_updates!r}")
         if self.network not in ("mlp", "cnn"):
             raise ValueError(f"unknown network {self.network!r}; use 'mlp' or 'cnn'")
         object.__setattr__(self, "hidden", tuple(self.hidden))
@@ -266,9 +278,26 @@ class PPO:
         n_out = self.env.action_dim if self.continuous else self.env.n_actions
         return ActorCritic(n_out, c.hidden, self.continuous, c.network, self.env.n_categories, c.value_head_gain)
 
+    @property
+    def sparse(self) -> bool:
+        """Lazy Adam on the one-hot lookup layer (see PPOConfig.sparse_updates)."""
+        return self.config.sparse_updates and self.env.n_categories > 0 and self.config.network == "mlp"
+
     def optimizer(self) -> optax.GradientTransformation:
+        """Gradient clipping by global norm, then Adam (SB3's).  With `sparse`, the other parameters' Adam."""
         c = self.config
-        return optax.chain(optax.clip_by_global_norm(c.max_grad_norm), optax.adam(c.learning_rate, eps=c.adam_eps))
+        # Adam is elementwise, so running it on all parameters as one flat vector is the same
+        # update; one fused kernel instead of one per leaf (about 1.35x faster PPO here)
+        adam = optax.flatten(optax.adam(c.learning_rate, eps=c.adam_eps))
+        if self.sparse:
+            return adam
+        return optax.chain(optax.clip_by_global_norm(c.max_grad_norm), adam)
+
+    def init_optimizer(self, params):
+        if not self.sparse:
+            return self.optimizer().init(params)
+        dense, tables = _split_tables(params)
+        return (self.optimizer().init(dense), {k: (jnp.zeros_like(t), jnp.zeros_like(t)) for k, t in tables.items()})
 
     def init(self, env_params, seed: int) -> PPOState:
         """A fresh policy and fresh environments, from `seed`."""
@@ -302,7 +331,7 @@ def _init_fn(algo: PPO):
         env_state, _ = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, c.n_envs), env_params)
         feats = jax.vmap(env.features, in_axes=(0, None))(env_state, env_params)
         params = net.init(k_net, feats[:1])
-        opt_state = algo.optimizer().init(params)
+        opt_state = algo.init_optimizer(params)
         return PPOState(params, opt_state, env_state, feats, key, jnp.zeros((), jnp.int32))
 
     return init
@@ -312,6 +341,60 @@ def _init_fn(algo: PPO):
 def _probs_fn(algo: PPO):
     net = algo.network
     return jax.jit(lambda params, x: jax.nn.softmax(net.apply(params, x)[0]))
+
+
+def _split_tables(params) -> tuple[dict, dict]:
+    """(the other parameters, the lookup layers' kernels), as flat dicts keyed by parameter path."""
+    from flax.traverse_util import flatten_dict
+
+    flat = flatten_dict(params)
+    is_table = lambda path: path[-1] == "kernel" and path[-2].startswith("OneHotDense")  # noqa: E731
+    return {k: v for k, v in flat.items() if not is_table(k)}, {k: v for k, v in flat.items() if is_table(k)}
+
+
+def _merge_tables(dense: dict, tables: dict):
+    from flax.traverse_util import unflatten_dict
+
+    return unflatten_dict({**dense, **tables})
+
+
+def _sparse_step(c: PPOConfig, tx, grad_fn, params, opt_state, mb):
+    """One minibatch step with lazy Adam on the lookup tables (PPOConfig.sparse_updates).
+
+    The loss is differentiated with respect to the minibatch's gathered table
+    rows (the tables replaced by those rows, the indices by 0..B-1), so no
+    dense table gradient is formed; rows of repeated states are summed.  The
+    gradient is clipped by its global norm exactly as optax.clip_by_global_norm
+    would clip the dense gradient (the norms are equal), the other parameters
+    take optax's Adam, and the touched rows take the same Adam update with the
+    shared step count.
+    """
+    idx, *rest = mb
+    b = idx.shape[0]
+    dense, tables = _split_tables(params)
+    rows = {k: t[idx] for k, t in tables.items()}
+    (loss, aux), (g_dense, g_rows) = grad_fn(dense, rows, (jnp.arange(b, dtype=idx.dtype), *rest))
+    u, inv = jnp.unique(idx, size=b, fill_value=next(iter(tables.values())).shape[0], return_inverse=True)
+    g_u = {k: jax.ops.segment_sum(g, inv.reshape(-1), num_segments=b) for k, g in g_rows.items()}
+    norm = optax.tree.norm((g_dense, g_u))
+    scale = jnp.where(norm < c.max_grad_norm, 1.0, c.max_grad_norm / norm)
+    g_dense, g_u = jax.tree.map(lambda g: g * scale, (g_dense, g_u))
+    dense_state, moments = opt_state
+    updates, dense_state = tx.update(g_dense, dense_state, dense)
+    dense = optax.apply_updates(dense, updates)
+    t = dense_state[0].count  # optax.adam's step count, already incremented for this step
+    b1, b2 = 0.9, 0.999
+    new_tables, new_moments = {}, {}
+    for k, table in tables.items():
+        m, v = moments[k]
+        m_u = b1 * m.at[u].get(mode="fill", fill_value=0.0) + (1 - b1) * g_u[k]
+        v_u = b2 * v.at[u].get(mode="fill", fill_value=0.0) + (1 - b2) * g_u[k] ** 2
+        m_hat = m_u / (1 - b1 ** t.astype(jnp.float32))
+        v_hat = v_u / (1 - b2 ** t.astype(jnp.float32))
+        step = -c.learning_rate * m_hat / (jnp.sqrt(v_hat) + c.adam_eps)
+        new_tables[k] = table.at[u].add(step, mode="drop")
+        new_moments[k] = (m.at[u].set(m_u, mode="drop"), v.at[u].set(v_u, mode="drop"))
+    return _merge_tables(dense, new_tables), (dense_state, new_moments), (loss, *aux)
 
 
 @lru_cache(maxsize=None)
@@ -352,7 +435,7 @@ def _update_fn(algo: PPO):
         _, adv = jax.lax.scan(back, (jnp.zeros_like(last_value), last_value), (values, rewards, dones), reverse=True)
         return adv, adv + values
 
-    def loss_fn(params, batch):
+    def loss_fn(params, batch, net=net):
         feats, action, logp_old, adv, ret = batch
         dist, value = net.apply(params, feats)
         logp = log_prob(dist, action, cont)
@@ -363,6 +446,13 @@ def _update_fn(algo: PPO):
         v_loss = jnp.mean((ret - value) ** 2)
         ent = entropy(dist, cont).mean()
         return pg + c.vf_coef * v_loss - c.ent_coef * ent, (pg, v_loss, ent)
+
+    # lazy Adam: the loss as a function of the other parameters and the minibatch's table rows,
+    # through the same network with a B-row lookup table (row i is the minibatch's i-th state)
+    rows_net = dataclasses.replace(net, n_categories=c.minibatch_size)
+    sparse_grad = jax.value_and_grad(
+        lambda dense, rows, mb: loss_fn(_merge_tables(dense, rows), mb, rows_net), argnums=(0, 1), has_aux=True
+    )
 
     @jax.jit
     def update(state: PPOState, env_params):
@@ -382,6 +472,9 @@ def _update_fn(algo: PPO):
 
             def minibatch(carry, mb):
                 params, opt_state = carry
+                if algo.sparse:
+                    params, opt_state, stats = _sparse_step(c, tx, sparse_grad, params, opt_state, mb)
+                    return (params, opt_state), stats
                 (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
                 updates, opt_state = tx.update(grads, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), (loss, *aux)
