@@ -11,10 +11,10 @@ paper (first plan, c4's cap, refinement, final route).  With --monolithic it
 also runs the monolithic PPO baseline (`vcrl baseline monolithic`, at least
 30M steps by default).  Prints markdown tables; --json FILE keeps the raw rows.
 
-    python benchmarks/bench_icrl.py                      # 10 seeds, paper settings (long: ~15-25 min)
+    python benchmarks/bench_icrl.py                      # 10 seeds, paper settings (~7 min here)
     python benchmarks/bench_icrl.py --seeds 0 1          # two seeds
     python benchmarks/bench_icrl.py --quick              # smoke test: 2 seeds, small N_train / N_max
-    python benchmarks/bench_icrl.py --monolithic         # plus the monolithic baseline (very long)
+    python benchmarks/bench_icrl.py --monolithic         # plus one monolithic baseline run (seconds to ~15 min)
 """
 
 from __future__ import annotations
