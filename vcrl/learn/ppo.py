@@ -383,7 +383,7 @@ def _sparse_step(c: PPOConfig, tx, grad_fn, params, opt_state, mb):
     updates, dense_state = tx.update(g_dense, dense_state, dense)
     dense = optax.apply_updates(dense, updates)
     t = dense_state[0].count  # optax.adam's step count, already incremented for this step
-    b1, b2 = 0.9, 0.999
+    b1, b2 = 0.9, 0.999  # optax.adam's defaults, as used for the other parameters
     new_tables, new_moments = {}, {}
     for k, table in tables.items():
         m, v = moments[k]
