@@ -199,14 +199,14 @@ def test_config_defaults_are_the_papers():
     assert PPOConfig(hidden=[32, 32]).hidden == (32, 32)
 
 
-
 def test_zero_value_head_leaves_the_policy_alone_until_the_first_reward():
     """Default value_head_gain 0: V = 0 at init, so a rollout without reward changes nothing; SB3's gain 1 does.
 
     This is why the default differs from SB3's: with gain 1 the random initial V acts as a random
     shaping potential, and PPO (entropy 0) turns deterministic before it ever sees the exit.
     """
-    no_exit = dataclasses.replace(je.make_params(LAYOUT, "c4"), exit_mask=jnp.zeros_like(je.make_params(LAYOUT, "c4").exit_mask))
+    c4 = je.make_params(LAYOUT, "c4")
+    no_exit = dataclasses.replace(c4, exit_mask=jnp.zeros_like(c4.exit_mask))
     feats = jnp.arange(MDP.n_states, dtype=jnp.int32)
     changed = {}
     for gain in (0.0, 1.0):
@@ -221,7 +221,6 @@ def test_zero_value_head_leaves_the_policy_alone_until_the_first_reward():
     assert changed[1.0] > 1e-6
     with pytest.raises(ValueError, match="value_head_gain"):
         PPOConfig(value_head_gain=-1.0)
-
 
 
 def test_sparse_adam_equals_optax_dense_adam_when_every_step_sees_the_same_states():
@@ -241,7 +240,6 @@ def test_sparse_adam_equals_optax_dense_adam_when_every_step_sees_the_same_state
         after[sparse] = algo.train(algo.init(params, 5), params, 1024).params
     for a, b in zip(jax.tree.leaves(after[True]), jax.tree.leaves(after[False]), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-7)
-    assert not PPO(ENV, PPOConfig(network="mlp")).env.n_categories == 0  # the lookup path was exercised
     with pytest.raises(ValueError, match="sparse_updates"):
         PPOConfig(sparse_updates="yes")
 

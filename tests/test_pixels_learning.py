@@ -160,5 +160,10 @@ def test_monolithic_baseline_with_image_observations():
 
     user = {"env": {"observation": "pixels"}, "ppo": SMALL_PPO, "loop": {"n_train": 1024}}
     out = experiment.monolithic(TWO_ROOMS, user, 0, 2048, None)
-    assert out["total_steps"] == 2048 and len(out["curve"]) == 2
-    assert 0.0 <= out["exact_success"] <= 1.0 and out["status"] in ("satisfied", "budget_exhausted")
+    steps = [n for n, _ in out["curve"]]
+    assert steps == sorted(steps) and steps[-1] == out["total_steps"] and all(n % 1024 == 0 for n in steps)
+    assert out["exact_success"] == out["curve"][-1][1]  # the last check is the reported success
+    satisfied = out["exact_success"] >= 1 - out["delta"]
+    assert out["status"] == ("satisfied" if satisfied else "budget_exhausted")
+    assert satisfied or out["total_steps"] == 2048  # it stops only when satisfied or at the bound
+    assert all(s < 1 - out["delta"] for _, s in out["curve"][:-1])  # never ran past a satisfied check

@@ -253,7 +253,7 @@ def monolithic(layout: str, user: dict, seed: int, max_steps: int, delta: float 
     backend = LabyrinthBackend(lay, ppo=ppo, **config["env"])
     params = je.make_params(lay, None)
     if backend.observation == "pixels":  # egocentric images by lookup, as in the ICRL backend
-        from vcrl.envs.pixels import PixelParams, batched_action_probs
+        from vcrl.envs.pixels import PixelParams
 
         params = PixelParams(params, backend.features)
     d = config["loop"]["delta"] if config["loop"]["delta"] is not None else lay.delta
@@ -262,10 +262,7 @@ def monolithic(layout: str, user: dict, seed: int, max_steps: int, delta: float 
     success, curve = 0.0, []
     while int(state.steps) < max_steps:
         state = backend.algo.train(state, params, min(chunk, max_steps - int(state.steps)))
-        if backend.observation == "pixels":
-            table = batched_action_probs(backend.algo, state.params, backend.features)
-        else:
-            table = backend.algo.action_probs(state.params, backend.features)
+        table = backend.table(None, state)  # the task policy over every tabular state
         success = subtask_success(backend.mdp, table, {lay.initial_state}, lay.target, lay.task_horizon).infimum
         curve.append((int(state.steps), success))
         if on_event:
