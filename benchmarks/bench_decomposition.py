@@ -23,6 +23,7 @@ import time
 def _child(solver: str, n: int, seed: int, repeats: int, limit: float, queue) -> None:
     from vcrl.hlm import build_hlm, max_reach
     from vcrl.hlm.generate import random_spec
+    from vcrl.properties import Reach
     from vcrl.synthesis import make_solver
 
     # Subsystems part-way through training: estimates in [0.9, 1) for 60%, 10% of them converged;
@@ -37,7 +38,7 @@ def _child(solver: str, n: int, seed: int, repeats: int, limit: float, queue) ->
     for _ in range(repeats):
         t0 = time.perf_counter()
         try:
-            result = make_solver(solver, **options).solve(hlm)
+            result = make_solver(solver, **options).solve(hlm, Reach.from_delta(hlm.spec.task.delta))
         except Exception as exc:  # a time limit, or Gurobi's size-limited licence
             queue.put({"error": f"{type(exc).__name__}: {exc}", "elapsed": time.perf_counter() - t0})
             return
@@ -94,7 +95,9 @@ def main() -> None:
                     print(f"n={n} seed={seed} {s}: median {statistics.median(r['times']):.4f}s", file=sys.stderr)
             rows.append((n, seed, res))
 
-    print("| subsystems | HLM states | solver | status | objective | median time (s) | exact speed-up | same answer | peak RSS (MB) | RSS after build (MB) |")
+    print(
+        "| subsystems | HLM states | solver | status | objective | median time (s) | exact speed-up | same answer | peak RSS (MB) | RSS after build (MB) |"
+    )
     print("|---:|---:|---|---|---:|---:|---:|---|---:|---:|")
     for n, seed, res in rows:
         ex = res["exact"]
@@ -102,7 +105,9 @@ def main() -> None:
         for s, r in res.items():
             if "error" in r:
                 what = "licence limit" if "size-limited" in r["error"] else "timeout"
-                print(f"| {n} | {ex['hlm_states']} | {s} | {what} | - | > {r['elapsed']:.1f} | > {r['elapsed'] / t_ex:.0f}x | - | - | - |")
+                print(
+                    f"| {n} | {ex['hlm_states']} | {s} | {what} | - | > {r['elapsed']:.1f} | > {r['elapsed'] / t_ex:.0f}x | - | - | - |"
+                )
                 continue
             t = statistics.median(r["times"])
             same = "-"

@@ -94,7 +94,9 @@ def analyse(run: Path, summary: dict) -> dict:
         "iterations_checked": len(lines),
         "mean_gap_predicted_minus_empirical": statistics.fmean(gaps) if gaps else None,
         "mean_abs_gap": statistics.fmean(abs(g) for g in gaps) if gaps else None,
-        "final_gap": (summary["predicted_success"] - summary["empirical_success"]["mean"]) if summary.get("empirical_success") else None,
+        "final_gap": (summary["predicted_success"] - summary["empirical_success"]["mean"])
+        if summary.get("empirical_success")
+        else None,
         "first_plan": planned[0] if planned else [],
         "refinement_iterations": refinements,
         "c4_steps": c4.get("steps"),
@@ -102,7 +104,8 @@ def analyse(run: Path, summary: dict) -> dict:
         "c4_optimal": c4.get("optimal"),
         "c4_capped": c4.get("capped"),
         "c4_capped_below_requirement": (
-            c4_cap_line is not None and c4_cap_line["subsystems"]["c4"]["lower_bound"] < c4_cap_line["requirements"]["c4"] - 1e-12
+            c4_cap_line is not None
+            and c4_cap_line["subsystems"]["c4"]["lower_bound"] < c4_cap_line["requirements"]["c4"] - 1e-12
         ),
         "schedule": [r["trained"] for r in trained],
     }
@@ -117,7 +120,9 @@ def run_seed(seed: int, out: Path, args, config: Path | None) -> dict:
         cmd += ["--config", str(config)]
     if args.no_report:
         cmd.append("--no-report")
-    rc, wall, rss = run_child(cmd, out / f"seed{seed}.json", out / f"seed{seed}.log", child_env(args.jax_cache), args.timeout)
+    rc, wall, rss = run_child(
+        cmd, out / f"seed{seed}.json", out / f"seed{seed}.log", child_env(args.jax_cache), args.timeout
+    )
     row = {"seed": seed, "exit": rc, "process_wall_s": wall, "peak_rss_mib": rss, "run": str(run)}
     if rc != 0:
         tail = (out / f"seed{seed}.log").read_text().strip().splitlines()[-3:]
@@ -142,8 +147,19 @@ def run_seed(seed: int, out: Path, args, config: Path | None) -> dict:
 
 
 def run_monolithic(out: Path, args, config: Path | None) -> dict:
-    cmd = [sys.executable, "-m", "vcrl.cli", "baseline", "monolithic", args.layout, "--max-steps", str(args.mono_max_steps),
-           "--seed", str(args.mono_seed), "--json"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "vcrl.cli",
+        "baseline",
+        "monolithic",
+        args.layout,
+        "--max-steps",
+        str(args.mono_max_steps),
+        "--seed",
+        str(args.mono_seed),
+        "--json",
+    ]
     if config is not None:
         cmd += ["--config", str(config)]
     rc, wall, rss = run_child(cmd, out / "monolithic.json", out / "monolithic.log", child_env(args.jax_cache), None)
@@ -190,19 +206,62 @@ def report(rows: list[dict], mono: dict | None, args, quick: bool) -> str:
     per_seed = []
     for r in rows:
         if r["status"] == "error":
-            per_seed.append([r["seed"], "error", "-", "-", fmt(r["process_wall_s"], 1), fmt(r["peak_rss_mib"], 0), "-", "-", "-", "-", "-", "-", "-"])
+            per_seed.append(
+                [
+                    r["seed"],
+                    "error",
+                    "-",
+                    "-",
+                    fmt(r["process_wall_s"], 1),
+                    fmt(r["peak_rss_mib"], 0),
+                    "-",
+                    "-",
+                    "-",
+                    "-",
+                    "-",
+                    "-",
+                    "-",
+                ]
+            )
             continue
-        per_seed.append([
-            r["seed"], r["status"], fmt(r["iterations"]), fmt(r["total_steps"]), fmt(r["process_wall_s"], 1),
-            fmt(r["peak_rss_mib"], 0), route_name(r["first_plan"]), ",".join(map(str, r["refinement_iterations"])) or "none",
-            f"{fmt(r['c4_exact'])} / {fmt(r['c4_optimal'])}" + (" capped" if r["c4_capped"] else ""),
-            route_name(r["path"]), f"{fmt(r['guaranteed'])} / {fmt(r['exact'])}", fmt(r["final_gap"]),
-            fmt(r["theorem1_all_iterations"]),
-        ])
-    parts.append("### Per seed\n\n" + table(
-        ["seed", "status", "iterations", "training steps", "wall s", "peak RSS MiB", "first plan", "refined at",
-         "c4 exact / σ*", "final route", "guaranteed / exact", "predicted − empirical", "Theorem 1 every iteration"],
-        per_seed))
+        per_seed.append(
+            [
+                r["seed"],
+                r["status"],
+                fmt(r["iterations"]),
+                fmt(r["total_steps"]),
+                fmt(r["process_wall_s"], 1),
+                fmt(r["peak_rss_mib"], 0),
+                route_name(r["first_plan"]),
+                ",".join(map(str, r["refinement_iterations"])) or "none",
+                f"{fmt(r['c4_exact'])} / {fmt(r['c4_optimal'])}" + (" capped" if r["c4_capped"] else ""),
+                route_name(r["path"]),
+                f"{fmt(r['guaranteed'])} / {fmt(r['exact'])}",
+                fmt(r["final_gap"]),
+                fmt(r["theorem1_all_iterations"]),
+            ]
+        )
+    parts.append(
+        "### Per seed\n\n"
+        + table(
+            [
+                "seed",
+                "status",
+                "iterations",
+                "training steps",
+                "wall s",
+                "peak RSS MiB",
+                "first plan",
+                "refined at",
+                "c4 exact / σ*",
+                "final route",
+                "guaranteed / exact",
+                "predicted − empirical",
+                "Theorem 1 every iteration",
+            ],
+            per_seed,
+        )
+    )
 
     ok = [r for r in rows if r["status"] != "error"]
     statuses = {}
@@ -222,13 +281,22 @@ def report(rows: list[dict], mono: dict | None, args, quick: bool) -> str:
         ["seeds", f"{len(rows)} ({', '.join(str(r['seed']) for r in rows)})"],
         *[[f"{k}", f"{len(v)}"] for k, v in sorted(statuses.items())],
         ["training steps: median / max", f"{fmt(int(statistics.median(steps)))} / {fmt(max(steps))}" if steps else "-"],
-        ["wall time s (whole process): median / max", f"{statistics.median(walls):.1f} / {max(walls):.1f}" if walls else "-"],
+        [
+            "wall time s (whole process): median / max",
+            f"{statistics.median(walls):.1f} / {max(walls):.1f}" if walls else "-",
+        ],
         ["loop wall time s: median", f"{statistics.median([r['loop_wall_s'] for r in ok]):.1f}" if ok else "-"],
-        ["iterations: median / max", f"{statistics.median([r['iterations'] for r in ok]):g} / {max(r['iterations'] for r in ok)}" if ok else "-"],
+        [
+            "iterations: median / max",
+            f"{statistics.median([r['iterations'] for r in ok]):g} / {max(r['iterations'] for r in ok)}" if ok else "-",
+        ],
         ["routes chosen", ", ".join(f"{k}: {v}" for k, v in sorted(routes.items())) or "-"],
         ["exact ≥ guaranteed on every iteration of every seed (Theorem 1)", fmt(theorem1)],
         ["mean gap predicted − empirical (over iterations, then seeds)", fmt(statistics.fmean(gaps)) if gaps else "-"],
-        ["mean abs(predicted − empirical) (over iterations, then seeds)", fmt(statistics.fmean(abs_gaps)) if abs_gaps else "-"],
+        [
+            "mean abs(predicted − empirical) (over iterations, then seeds)",
+            fmt(statistics.fmean(abs_gaps)) if abs_gaps else "-",
+        ],
         ["mean gap predicted − empirical at the end", fmt(statistics.fmean(final_gaps)) if final_gaps else "-"],
         ["peak RSS MiB (max over seeds)", fmt(rss, 0) if rss is not None else "-"],
     ]
@@ -239,21 +307,47 @@ def report(rows: list[dict], mono: dict | None, args, quick: bool) -> str:
         parts.append("### Runs not satisfied\n\n" + table(["seed", "status", "reason"], reasons))
 
     if mono is not None:
-        parts.append("### Monolithic PPO baseline\n\n" + table(
-            ["status", "training steps", "max steps", "exact success", "wall s", "peak RSS MiB"],
-            [[mono.get("status"), fmt(mono.get("total_steps")), fmt(mono["max_steps"]), fmt(mono.get("exact_success")),
-              fmt(mono["process_wall_s"], 1), fmt(mono["peak_rss_mib"], 0)]]))
+        parts.append(
+            "### Monolithic PPO baseline\n\n"
+            + table(
+                ["status", "training steps", "max steps", "exact success", "wall s", "peak RSS MiB"],
+                [
+                    [
+                        mono.get("status"),
+                        fmt(mono.get("total_steps")),
+                        fmt(mono["max_steps"]),
+                        fmt(mono.get("exact_success")),
+                        fmt(mono["process_wall_s"], 1),
+                        fmt(mono["peak_rss_mib"], 0),
+                    ]
+                ],
+            )
+        )
 
     if quick or args.trainer == "optimal" or args.config or args.layout != "labyrinth":
-        parts.append("Goals not assessed: these are not the paper's settings (--quick, --trainer optimal, --config or another layout).")
+        parts.append(
+            "Goals not assessed: these are not the paper's settings (--quick, --trainer optimal, --config or another layout)."
+        )
     elif ok:
         honest = all(r["status"] == "satisfied" or (r["status"] == "infeasible" and r["reason"]) for r in rows)
         goals = [
-            ["median wall time ≤ 90 s", f"{statistics.median(walls):.1f} s", fmt(statistics.median(walls) <= GOAL_MEDIAN_WALL_S)],
+            [
+                "median wall time ≤ 90 s",
+                f"{statistics.median(walls):.1f} s",
+                fmt(statistics.median(walls) <= GOAL_MEDIAN_WALL_S),
+            ],
             ["peak RSS ≤ 2 GiB", f"{rss:.0f} MiB", fmt(rss <= GOAL_PEAK_RSS_MIB)],
-            ["median training steps ≤ 1.5M", fmt(int(statistics.median(steps))), fmt(statistics.median(steps) <= GOAL_MEDIAN_STEPS)],
+            [
+                "median training steps ≤ 1.5M",
+                fmt(int(statistics.median(steps))),
+                fmt(statistics.median(steps) <= GOAL_MEDIAN_STEPS),
+            ],
             ["max training steps ≤ 3M", fmt(max(steps)), fmt(max(steps) <= GOAL_MAX_STEPS)],
-            ["every seed satisfied or honestly infeasible", ", ".join(f"{k} {len(v)}" for k, v in sorted(statuses.items())), fmt(honest)],
+            [
+                "every seed satisfied or honestly infeasible",
+                ", ".join(f"{k} {len(v)}" for k, v in sorted(statuses.items())),
+                fmt(honest),
+            ],
             ["Theorem 1 on every iteration", "", fmt(theorem1)],
         ]
         parts.append("### Goals (issue 5)\n\n" + table(["goal", "measured", "met"], goals))
@@ -263,17 +357,26 @@ def report(rows: list[dict], mono: dict | None, args, quick: bool) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", help="seeds to run (default 0..9, or 0 1 with --quick)")
-    ap.add_argument("--quick", action="store_true",
-                    help=f"smoke test: seeds 0 1 and small loop settings {QUICK_LOOP} (goals not assessed)")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"smoke test: seeds 0 1 and small loop settings {QUICK_LOOP} (goals not assessed)",
+    )
     ap.add_argument("--layout", default="labyrinth", help="layout name or file (default labyrinth)")
     ap.add_argument("--trainer", choices=["ppo", "optimal"], help="default: the run's default (ppo)")
     ap.add_argument("--config", help="a vcrl run --config file (replaces --quick's loop settings)")
     ap.add_argument("--no-report", action="store_true", help="pass --no-report (the default times the report too)")
     ap.add_argument("--monolithic", action="store_true", help="also run the monolithic PPO baseline (long)")
-    ap.add_argument("--mono-max-steps", type=int, help=f"monolithic step bound (default {PAPER_MONOLITHIC_STEPS:,}; 1M with --quick)")
+    ap.add_argument(
+        "--mono-max-steps",
+        type=int,
+        help=f"monolithic step bound (default {PAPER_MONOLITHIC_STEPS:,}; 1M with --quick)",
+    )
     ap.add_argument("--mono-seed", type=int, default=0)
     ap.add_argument("--out", help="directory for the run directories (default: a new temporary directory, kept)")
-    ap.add_argument("--jax-cache", help="a JAX compilation cache directory for the children (default: none, cold compiles)")
+    ap.add_argument(
+        "--jax-cache", help="a JAX compilation cache directory for the children (default: none, cold compiles)"
+    )
     ap.add_argument("--timeout", type=float, help="seconds per seed before it is killed (default: none)")
     ap.add_argument("--json", metavar="FILE", help="write the raw rows as JSON")
     args = ap.parse_args(argv)
@@ -291,7 +394,10 @@ def main(argv: list[str] | None = None) -> int:
         config = out / "quick-config.yaml"
         config.write_text(yaml.safe_dump({"loop": QUICK_LOOP}))
 
-    print(f"bench_icrl: {len(seeds)} seeds on {args.layout}, trainer {args.trainer or 'ppo'}, runs in {out}", file=sys.stderr)
+    print(
+        f"bench_icrl: {len(seeds)} seeds on {args.layout}, trainer {args.trainer or 'ppo'}, runs in {out}",
+        file=sys.stderr,
+    )
     rows = []
     for seed in seeds:
         row = run_seed(seed, out, args, config)
@@ -300,14 +406,21 @@ def main(argv: list[str] | None = None) -> int:
             f"seed {seed}: {row['status']} after {row.get('iterations', '-')} iterations, "
             f"{fmt(row.get('total_steps'))} steps, {row['process_wall_s']:.1f} s, {row['peak_rss_mib']:.0f} MiB, "
             f"route {route_name(row.get('path', []))}",
-            file=sys.stderr, flush=True,
+            file=sys.stderr,
+            flush=True,
         )
     mono = None
     if args.monolithic:
         if args.mono_max_steps < PAPER_MONOLITHIC_STEPS:
-            print(f"note: the monolithic bound {args.mono_max_steps:,} is below the paper's {PAPER_MONOLITHIC_STEPS:,} steps", file=sys.stderr)
+            print(
+                f"note: the monolithic bound {args.mono_max_steps:,} is below the paper's {PAPER_MONOLITHIC_STEPS:,} steps",
+                file=sys.stderr,
+            )
         mono = run_monolithic(out, args, config)
-        print(f"monolithic: {mono.get('status')} after {fmt(mono.get('total_steps'))} steps, {mono['process_wall_s']:.1f} s", file=sys.stderr)
+        print(
+            f"monolithic: {mono.get('status')} after {fmt(mono.get('total_steps'))} steps, {mono['process_wall_s']:.1f} s",
+            file=sys.stderr,
+        )
 
     print(report(rows, mono, args, args.quick))
     if args.json:

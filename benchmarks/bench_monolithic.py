@@ -29,7 +29,7 @@ from pathlib import Path
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_icrl import REPO, child_env, fmt, run_child  # noqa: E402
+from bench_icrl import REPO, child_env, fmt, run_child
 
 VARIANTS = {
     "default": ({}, None, 30_000_000),
@@ -48,8 +48,19 @@ def run(variant: str, seed: int, out: Path, max_steps: int | None) -> dict:
         data["task_horizon"] = horizon
         layout = str(out / f"labyrinth-task-horizon-{horizon}.yaml")
         Path(layout).write_text(yaml.safe_dump(data, sort_keys=False))
-    cmd = [sys.executable, "-m", "vcrl.cli", "baseline", "monolithic", layout, "--max-steps", str(bound),
-           "--seed", str(seed), "--json"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "vcrl.cli",
+        "baseline",
+        "monolithic",
+        layout,
+        "--max-steps",
+        str(bound),
+        "--seed",
+        str(seed),
+        "--json",
+    ]
     if user:
         cfg = out / f"{variant}.yaml"
         cfg.write_text(yaml.safe_dump(user))
@@ -81,13 +92,19 @@ def main(argv=None) -> int:
         for seed in args.seeds if variant == "default" else args.variant_seeds:
             row = run(variant, seed, out, args.max_steps)
             rows.append(row)
-            print(f"{variant} seed {seed}: {row['status']} after {fmt(row.get('total_steps'))} steps, "
-                  f"{row['process_wall_s']:.1f} s", file=sys.stderr, flush=True)
+            print(
+                f"{variant} seed {seed}: {row['status']} after {fmt(row.get('total_steps'))} steps, "
+                f"{row['process_wall_s']:.1f} s",
+                file=sys.stderr,
+                flush=True,
+            )
     print("| variant | task horizon | seed | status | training steps | exact task success | wall s | peak RSS MiB |")
     print("|---|---:|---:|---|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['variant']} | {fmt(r.get('task_horizon'))} | {r['seed']} | {r['status']} (bound {r['bound']:,}) | "
-              f"{fmt(r.get('total_steps'))} | {fmt(r.get('exact_success'))} | {r['process_wall_s']:.1f} | {r['peak_rss_mib']:.0f} |")
+        print(
+            f"| {r['variant']} | {fmt(r.get('task_horizon'))} | {r['seed']} | {r['status']} (bound {r['bound']:,}) | "
+            f"{fmt(r.get('total_steps'))} | {fmt(r.get('exact_success'))} | {r['process_wall_s']:.1f} | {r['peak_rss_mib']:.0f} |"
+        )
     print()
     print("| variant | satisfied | median steps (satisfied runs) | max steps |")
     print("|---|---:|---:|---:|")
@@ -95,7 +112,9 @@ def main(argv=None) -> int:
         rs = [r for r in rows if r["variant"] == v]
         ok = [r["total_steps"] for r in rs if r["status"] == "satisfied"]
         steps = [r["total_steps"] for r in rs if r.get("total_steps") is not None]
-        print(f"| {v} | {len(ok)}/{len(rs)} | {fmt(int(statistics.median(ok))) if ok else '-'} | {fmt(max(steps)) if steps else '-'} |")
+        print(
+            f"| {v} | {len(ok)}/{len(rs)} | {fmt(int(statistics.median(ok))) if ok else '-'} | {fmt(max(steps)) if steps else '-'} |"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
     return 0 if all(r["status"] != "error" for r in rows) else 1

@@ -50,7 +50,8 @@ def _vcrl_child(tile: int, steps: int, xla_conv: bool, q) -> None:
     import jax
 
     import vcrl.learn.ppo as ppo_mod
-    from vcrl.envs.pixels import PixelConfig, make_pixel_params, pixel_functional_env
+    from vcrl.backends.trainers import pixel_functional_env
+    from vcrl.envs.pixels import PixelConfig, make_pixel_params
 
     if xla_conv:  # flax's convolution (XLA's CPU kernel), same parameters
         import math
@@ -65,8 +66,14 @@ def _vcrl_child(tile: int, steps: int, xla_conv: bool, q) -> None:
             @nn.compact
             def __call__(self, x):
                 k, s = self.kernel_size, self.stride
-                return nn.Conv(self.features, (k, k), (s, s), padding="VALID",
-                               kernel_init=nn.initializers.orthogonal(math.sqrt(2)), name="conv")(x)
+                return nn.Conv(
+                    self.features,
+                    (k, k),
+                    (s, s),
+                    padding="VALID",
+                    kernel_init=nn.initializers.orthogonal(math.sqrt(2)),
+                    name="conv",
+                )(x)
 
         ppo_mod._Conv = XlaConv
     params = make_pixel_params("labyrinth", "c4", pixels=PixelConfig(tile_size=tile))
@@ -79,8 +86,15 @@ def _vcrl_child(tile: int, steps: int, xla_conv: bool, q) -> None:
     state = jax.block_until_ready(algo.train(state, params, steps))
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     n = int(state.steps) - 512
-    q.put({"steps": n, "sps": n / wall, "cpu_sps": n / cpu, "compile_s": first - wall * 512 / n,
-           "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
+    q.put(
+        {
+            "steps": n,
+            "sps": n / wall,
+            "cpu_sps": n / cpu,
+            "compile_s": first - wall * 512 / n,
+            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        }
+    )
 
 
 def _sb3_child(tile: int, steps: int, threads: int, q) -> None:
@@ -91,15 +105,23 @@ def _sb3_child(tile: int, steps: int, threads: int, q) -> None:
     lay = load_layout("labyrinth")
     cfg = PixelConfig(tile_size=tile)
     images = pixel_table(lay, cfg)
-    trainer = SB3Trainer(lambda c: PixelLabyrinthEnv(lay, c, pixels=cfg, images=images), policy="CnnPolicy",
-                         torch_threads=threads)
+    trainer = SB3Trainer(
+        lambda c: PixelLabyrinthEnv(lay, c, pixels=cfg, images=images), policy="CnnPolicy", torch_threads=threads
+    )
     state = trainer.train("c4", None, 512, seed=0)  # warm-up
     t0, c0 = time.perf_counter(), time.process_time()
     state = trainer.train("c4", state, steps, seed=0)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     n = trainer.steps(state) - 512
-    q.put({"steps": n, "sps": n / wall, "cpu_sps": n / cpu, "compile_s": None,
-           "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
+    q.put(
+        {
+            "steps": n,
+            "sps": n / wall,
+            "cpu_sps": n / cpu,
+            "compile_s": None,
+            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        }
+    )
 
 
 def _spawn(target, *args) -> dict:
@@ -140,7 +162,8 @@ def end_to_end(out: Path, seed: int, extra: list[str]) -> dict:
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
         "planned_routes": routes,
         "theorem1_every_iteration": theorem1,
-        "trained_steps_per_s": summary["total_steps"] / max(sum(h["steps_trained"] / (h["train_steps_per_s"] or float("inf")) for h in history), 1e-9),
+        "trained_steps_per_s": summary["total_steps"]
+        / max(sum(h["steps_trained"] / (h["train_steps_per_s"] or float("inf")) for h in history), 1e-9),
     }
 
 
@@ -150,11 +173,15 @@ def end_to_end(out: Path, seed: int, extra: list[str]) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tiles", type=int, nargs="+", default=[6, 8, 20])
-    ap.add_argument("--steps", type=int, default=8192, help="measured steps per throughput run (a quarter at tile >= 16)")
+    ap.add_argument(
+        "--steps", type=int, default=8192, help="measured steps per throughput run (a quarter at tile >= 16)"
+    )
     ap.add_argument("--no-sb3", action="store_true")
     ap.add_argument("--no-e2e", action="store_true")
     ap.add_argument("--e2e-only", action="store_true")
-    ap.add_argument("--e2e-dir", type=Path, help="run directory of the end-to-end run (default: a fresh one under runs/)")
+    ap.add_argument(
+        "--e2e-dir", type=Path, help="run directory of the end-to-end run (default: a fresh one under runs/)"
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, help="also write the raw numbers to this file")
     args = ap.parse_args()
@@ -169,40 +196,61 @@ def main() -> None:
                 runs.append(("vcrl-xla-conv", _vcrl_child, (tile, max(512, n // 4), True)))
             if not args.no_sb3:
                 for threads in (1, 2) if tile == 6 else (1,):
-                    runs.append((f"SB3 CnnPolicy, {threads} thread{'s' * (threads > 1)}", _sb3_child,
-                                 (tile, n if tile < 16 else max(512, n // 2), threads)))
+                    runs.append(
+                        (
+                            f"SB3 CnnPolicy, {threads} thread{'s' * (threads > 1)}",
+                            _sb3_child,
+                            (tile, n if tile < 16 else max(512, n // 2), threads),
+                        )
+                    )
             for name, fn, a in runs:
                 res = _spawn(fn, *a)
                 res.update(trainer=name, tile=tile, side=7 * tile)
                 raw["throughput"].append(res)
                 rows.append(res)
-                print(f"  {name:26s} tile {tile:2d}: {res['sps']:7.0f} steps/s  ({res['cpu_sps']:.0f} per CPU-s)", file=sys.stderr, flush=True)
+                print(
+                    f"  {name:26s} tile {tile:2d}: {res['sps']:7.0f} steps/s  ({res['cpu_sps']:.0f} per CPU-s)",
+                    file=sys.stderr,
+                    flush=True,
+                )
     if not args.no_e2e:
         out = args.e2e_dir or REPO / "runs" / f"bench-pixels-seed{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-        print(f"  end to end: vcrl run labyrinth-pixels --seed {args.seed} --out {out} ...", file=sys.stderr, flush=True)
+        print(
+            f"  end to end: vcrl run labyrinth-pixels --seed {args.seed} --out {out} ...", file=sys.stderr, flush=True
+        )
         raw["e2e"] = end_to_end(out, args.seed, [])
         raw["e2e"]["dir"] = str(out)
     raw["load_after"] = os.getloadavg()
 
-    print(f"\nCPU: {os.cpu_count()} cores; load average before {raw['load_before'][0]:.1f}, after {raw['load_after'][0]:.1f} "
-          "(other jobs on the machine slow the wall-clock numbers; steps per CPU-second are less affected)\n")
+    print(
+        f"\nCPU: {os.cpu_count()} cores; load average before {raw['load_before'][0]:.1f}, after {raw['load_after'][0]:.1f} "
+        "(other jobs on the machine slow the wall-clock numbers; steps per CPU-second are less affected)\n"
+    )
     if rows:
         print("| trainer | tile | image | steps/s (wall) | steps per CPU-s | compile s | peak RSS MB | est. 1M steps |")
         print("|---|---:|---:|---:|---:|---:|---:|---:|")
         for r in rows:
             comp = "-" if r["compile_s"] is None else f"{r['compile_s']:.0f}"
-            print(f"| {r['trainer']} | {r['tile']} | {r['side']}x{r['side']} | {r['sps']:.0f} | {r['cpu_sps']:.0f} | {comp} | "
-                  f"{r['rss_mb']:.0f} | {1e6 / r['sps'] / 60:.0f} min |")
+            print(
+                f"| {r['trainer']} | {r['tile']} | {r['side']}x{r['side']} | {r['sps']:.0f} | {r['cpu_sps']:.0f} | {comp} | "
+                f"{r['rss_mb']:.0f} | {1e6 / r['sps'] / 60:.0f} min |"
+            )
     e = raw["e2e"]
     if e:
         s = e["summary"]
         emp = s["empirical_success"] or {}
-        print("\n| end to end (`vcrl run labyrinth-pixels`, seed %d, tile 6) | value |" % s["seed"])
+        print(f"\n| end to end (`vcrl run labyrinth-pixels`, seed {s['seed']}, tile 6) | value |")
         print("|---|---|")
         for k, v in [
             ("status", f"{s['status']} ({s['reason']})"),
-            ("wall time", f"{s['wall_time_s']:.0f} s ({s['wall_time_s'] / 60:.1f} min; process {e['wall_s']:.0f} s{', resumed' if e['resumed'] else ''})"),
-            ("training steps", f"{s['total_steps']:,} in {s['iterations']} iterations (estimation steps {s['estimation_steps']:,})"),
+            (
+                "wall time",
+                f"{s['wall_time_s']:.0f} s ({s['wall_time_s'] / 60:.1f} min; process {e['wall_s']:.0f} s{', resumed' if e['resumed'] else ''})",
+            ),
+            (
+                "training steps",
+                f"{s['total_steps']:,} in {s['iterations']} iterations (estimation steps {s['estimation_steps']:,})",
+            ),
             ("training throughput", f"{e['trained_steps_per_s']:.0f} steps/s"),
             ("peak RSS", f"{e['peak_rss_mb']:.0f} MB"),
             ("first planned route", " -> ".join(e["planned_routes"][0]) if e["planned_routes"] else "-"),
@@ -221,8 +269,10 @@ def main() -> None:
         print("|---|---:|---:|---:|---:|---|")
         for n, x in s["subsystems"].items():
             if x["steps"]:
-                f = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
-                print(f"| {n} | {x['steps']:,} | {f(x['lower_bound'])} | {f(x['optimal'])} | {f(x['optimality_ratio'])} | {'yes' if x['capped'] else ''} |")
+                f = lambda v: "-" if v is None else f"{v:.4f}"
+                print(
+                    f"| {n} | {x['steps']:,} | {f(x['lower_bound'])} | {f(x['optimal'])} | {f(x['optimality_ratio'])} | {'yes' if x['capped'] else ''} |"
+                )
     if args.json:
         args.json.write_text(json.dumps(raw, indent=2, default=str) + "\n")
 

@@ -57,28 +57,17 @@ def _rss_mb() -> float:
 
 
 def _vcrl_setup(subsystem: str, observation: str, ppo: dict | None = None):
-    """vcrl's PPO on the JAX environment, built as the labyrinth backend builds it (`ppo`: PPOConfig overrides)."""
+    """vcrl's PPO on the JAX environment, exactly as the labyrinth backend builds it (`ppo`: PPOConfig overrides)."""
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    import jax.numpy as jnp
 
-    from vcrl.envs import jax_env as je
+    from vcrl.backends.trainers import PPOTrainer
     from vcrl.envs.layout import load_layout
     from vcrl.envs.tabular import tabular_model
-    from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig
 
     layout = load_layout("labyrinth")
     mdp = tabular_model(layout)
-    index = observation == "index"
-    env = FunctionalEnv(je.reset, je.step, je.state_index if index else je.onehot,
-                        lambda row, p: je.EnvState(row[0], row[1], row[2], jnp.zeros((), jnp.int32)), n_actions=3,
-                        n_categories=mdp.n_states if index else 0)
-    params = je.make_params(layout, subsystem)
-    if index:
-        feats = jnp.arange(mdp.n_states, dtype=jnp.int32)
-    else:
-        st = jnp.asarray(mdp.states, dtype=jnp.int32)
-        feats = je.onehot(je.EnvState(st[:, 0], st[:, 1], st[:, 2], jnp.zeros(len(st), jnp.int32)), params)
-    return PPO(env, PPOConfig(**(ppo or {}))), params, layout, mdp, feats
+    trainer = PPOTrainer(layout, mdp, ppo or {}, observation)
+    return trainer.algo, trainer.env_params[subsystem], layout, mdp, trainer.features
 
 
 def _vcrl_throughput(subsystem: str, observation: str, steps: int, repeats: int, ppo: dict | None, queue) -> None:
@@ -139,8 +128,10 @@ def _sb3_throughput(subsystem: str, observation: str, steps: int, repeats: int, 
     queue.put({"rates": rates, "rss_mb": _rss_mb()})
 
 
-def _vcrl_learning(subsystem: str, observation: str, seeds: list[int], checkpoints: list[int], ppo: dict | None, queue) -> None:
-    from vcrl.verify.exact import subtask_success
+def _vcrl_learning(
+    subsystem: str, observation: str, seeds: list[int], checkpoints: list[int], ppo: dict | None, queue
+) -> None:
+    from vcrl.verify import subtask_success
 
     algo, params, layout, mdp, feats = _vcrl_setup(subsystem, observation, ppo)
     c = layout.subsystem(subsystem)
@@ -155,7 +146,7 @@ def _vcrl_learning(subsystem: str, observation: str, seeds: list[int], checkpoin
 
 
 def _sb3_learning(subsystem: str, observation: str, seeds: list[int], checkpoints: list[int], queue) -> None:
-    from vcrl.verify.exact import subtask_success
+    from vcrl.verify import subtask_success
 
     trainer, layout, mdp, obs = _sb3_setup(observation)
     c = layout.subsystem(subsystem)
@@ -192,7 +183,7 @@ def _mean_std(xs: list[float]) -> str:
 def _within_noise(a: list[float], b: list[float]) -> str:
     """|mean difference| against 2 standard errors of the difference (seed-to-seed spread)."""
     diff = statistics.mean(a) - statistics.mean(b)
-    var = lambda xs: statistics.variance(xs) if len(xs) > 1 else 0.0  # noqa: E731
+    var = lambda xs: statistics.variance(xs) if len(xs) > 1 else 0.0
     se = math.sqrt(var(a) / len(a) + var(b) / len(b))
     verdict = "within noise" if abs(diff) <= max(2 * se, 0.02) else "differs"
     return f"{diff:+.3f} (2 SE {2 * se:.3f}: {verdict})"
@@ -205,8 +196,12 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=50_000, help="steps per throughput repeat")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--learn-subsystem", default="c5")
-    ap.add_argument("--observation", choices=("index", "xyd"), default="index",
-                    help="network input on both sides (index: the backend's default)")
+    ap.add_argument(
+        "--observation",
+        choices=("index", "xyd"),
+        default="index",
+        help="network input on both sides (index: the backend's default)",
+    )
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--checkpoints", default="25000,50000,200000", help="comma-separated step counts")
     ap.add_argument("--no-learning", action="store_true", help="skip (d)")
@@ -218,8 +213,11 @@ def main(argv=None) -> None:
 
     import platform
 
-    print(f"# PPO benchmark: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-          f"python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}", flush=True)
+    print(
+        f"# PPO benchmark: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+        f"python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}",
+        flush=True,
+    )
     t_all = time.perf_counter()
     print(f"observation: {args.observation}", flush=True)
     dense = {"sparse_updates": False}  # dense Adam on every row of the lookup layer, as SB3 (index input only)
@@ -248,13 +246,17 @@ def main(argv=None) -> None:
     print()
     print(f"| measure (observation: {args.observation}) | vcrl PPO (JAX) | SB3 PPO + MiniGrid | vcrl / SB3 |")
     print("|---|---|---|---|")
-    print(f"| throughput on {args.subsystem}, steps/s (median of {args.repeats} x {args.steps:,}) "
-          f"| {rj:,.0f} | {rs:,.0f} | {ratio:.1f}x |")
+    print(
+        f"| throughput on {args.subsystem}, steps/s (median of {args.repeats} x {args.steps:,}) "
+        f"| {rj:,.0f} | {rs:,.0f} | {ratio:.1f}x |"
+    )
     if jd is not None:
         rd = statistics.median(jd["rates"])
         print(f"| throughput, vcrl with dense Adam (sparse_updates: false) | {rd:,.0f} | {rs:,.0f} | {rd / rs:.1f}x |")
     print(f"| compile, s (init + first update) | {jx['compile_s']:.1f} | none | |")
-    print(f"| peak memory (ru_maxrss), MB | {jx['rss_mb']:.0f} | {sb['rss_mb']:.0f} | {jx['rss_mb'] / sb['rss_mb']:.2f} |")
+    print(
+        f"| peak memory (ru_maxrss), MB | {jx['rss_mb']:.0f} | {sb['rss_mb']:.0f} | {jx['rss_mb'] / sb['rss_mb']:.2f} |"
+    )
     if learn:
         lj, ld, ls = learn
         for label, lv in (("", lj), (", vcrl dense Adam", ld)):
@@ -262,16 +264,22 @@ def main(argv=None) -> None:
                 continue
             for n in checkpoints:
                 a, b = lv["success"][n], ls["success"][n]
-                print(f"| exact success of {args.learn_subsystem} after {n:,} steps{label} ({len(seeds)} seeds; seeds > 0.5) "
-                      f"| {_mean_std(a)} ({sum(x > 0.5 for x in a)}/{len(a)}) "
-                      f"| {_mean_std(b)} ({sum(x > 0.5 for x in b)}/{len(b)}) | {_within_noise(a, b)} |")
-        print(f"| learning wall time, s ({len(seeds)} seeds x {checkpoints[-1]:,} steps) "
-              f"| {lj['wall_s']:.0f} | {ls['wall_s']:.0f} | SB3 takes {ls['wall_s'] / lj['wall_s']:.1f}x as long |")
+                print(
+                    f"| exact success of {args.learn_subsystem} after {n:,} steps{label} ({len(seeds)} seeds; seeds > 0.5) "
+                    f"| {_mean_std(a)} ({sum(x > 0.5 for x in a)}/{len(a)}) "
+                    f"| {_mean_std(b)} ({sum(x > 0.5 for x in b)}/{len(b)}) | {_within_noise(a, b)} |"
+                )
+        print(
+            f"| learning wall time, s ({len(seeds)} seeds x {checkpoints[-1]:,} steps) "
+            f"| {lj['wall_s']:.0f} | {ls['wall_s']:.0f} | SB3 takes {ls['wall_s'] / lj['wall_s']:.1f}x as long |"
+        )
     print()
     goal = "met" if ratio >= 25 else "NOT met"
-    print(f"Goal of at least 25x SB3's throughput: {goal} ({ratio:.1f}x). Total benchmark time "
-          f"{time.perf_counter() - t_all:.0f} s; load average at the end {os.getloadavg()[0]:.1f} "
-          f"(other jobs on this machine slow both sides).")
+    print(
+        f"Goal of at least 25x SB3's throughput: {goal} ({ratio:.1f}x). Total benchmark time "
+        f"{time.perf_counter() - t_all:.0f} s; load average at the end {os.getloadavg()[0]:.1f} "
+        f"(other jobs on this machine slow both sides)."
+    )
 
 
 if __name__ == "__main__":

@@ -5,7 +5,9 @@ built once, caches warm); peak memory is the tracemalloc peak of one call
 (numpy buffers included). Policies are softmax of goal-directed logits
 (beta 0.5: subsystems of 0.8 to 0.99), the meta-policies the HLM-optimal one
 for p_c = inf sigma_c and a random stationary one (every subsystem, the c6/c7
-cycle included).
+cycle included). The first row is the quantity tests/test_verify_labyrinth.py
+used to assert (under 50 ms): sigma_c4 for a random Dirichlet policy table,
+successor cache warm.
 
     python benchmarks/bench_verify.py [--repeats 20] [--batch 256] [--no-storm]
 """
@@ -74,14 +76,33 @@ def main() -> None:
     random_meta = MetaPolicy(probs)
 
     rows = []
-    print(f"labyrinth: {mdp.n_states} states, {mdp.n_actions} actions, {len(spec.subsystems)} subsystems, "
-          f"T = {spec.subsystems[0].horizon}; {args.repeats} repeats\n")
+    random_pi = np.random.default_rng(0).dirichlet(np.ones(mdp.n_actions), size=mdp.n_states)
+    c4 = spec.subsystem("c4")
+    t, mem, res = measure(lambda: subsystem_success(mdp, c4, random_pi), args.repeats)
+    rows.append(
+        (
+            "sigma_c4, random Dirichlet policy",
+            t,
+            mem,
+            f"inf sigma = {res.infimum:.4f}; target < 50 ms ({'met' if t < 0.050 else 'MISSED'})",
+        )
+    )
+    print(
+        f"labyrinth: {mdp.n_states} states, {mdp.n_actions} actions, {len(spec.subsystems)} subsystems, "
+        f"T = {spec.subsystems[0].horizon}; {args.repeats} repeats\n"
+    )
     for c in spec.subsystems:
         t, mem, res = measure(lambda c=c: subsystem_success(mdp, c, policies[c.name]), args.repeats)
         t_opt, mem_opt, best = measure(lambda c=c: optimal_subsystem_success(mdp, c), args.repeats)
-        rows.append((f"sigma_{c.name} (policy) / sigma*_{c.name}", t, mem,
-                     f"inf sigma = {res.infimum:.4f}, inf sigma* = {best.infimum:.4f} ({t_opt * 1e3:.2f} ms,"
-                     f" {mem_opt:.1f} MiB)"))
+        rows.append(
+            (
+                f"sigma_{c.name} (policy) / sigma*_{c.name}",
+                t,
+                mem,
+                f"inf sigma = {res.infimum:.4f}, inf sigma* = {best.infimum:.4f} ({t_opt * 1e3:.2f} ms,"
+                f" {mem_opt:.1f} MiB)",
+            )
+        )
     for label, meta in (("HLM-optimal", plan.policy), ("random", random_meta)):
         t, mem, value = measure(lambda meta=meta: composite_success(mdp, spec, meta, policies), args.repeats)
         rows.append((f"composite, {label} meta-policy", t, mem, f"P(reach F_targ) = {value:.6f}"))
@@ -89,8 +110,7 @@ def main() -> None:
     batch = {n: np.broadcast_to(pi, (args.batch, *pi.shape)) for n, pi in policies.items()}
     reps = max(1, args.repeats // 10)
     t, mem, system = measure(lambda: compose(mdp, spec, batch), reps)
-    rows.append((f"compose {args.batch} systems x 12 subsystems", t, mem,
-                 f"{t / args.batch * 1e3:.2f} ms per system"))
+    rows.append((f"compose {args.batch} systems x 12 subsystems", t, mem, f"{t / args.batch * 1e3:.2f} ms per system"))
     metas = np.broadcast_to(probs, (args.batch, *probs.shape))
     t, mem, _ = measure(lambda: system.success(metas), args.repeats)
     rows.append((f"success of {args.batch} composed systems", t, mem, "one batched linear solve"))

@@ -1,10 +1,12 @@
-"""Shared fixtures and independent oracles for the high-level-model tests.
+"""Shared fixtures and independent oracles for the tests.
 
 Nothing here calls the planner or the solvers under test: the oracles below
 work from the HLM's raw structure (classes, available subsystems, succ) and
 from first principles (Markov-chain reach probabilities by a linear solve,
 enumeration of all deterministic memoryless policies, enumeration of simple
-paths by depth-first search, and a generic NLP solver per path).
+paths by depth-first search, and a generic NLP solver per path), or from a
+tabular MDP's raw (S, A, K) arrays (finite-horizon reach probabilities by a
+sparse matrix recursion written here, and Storm on the PRISM export).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 import yaml
 from scipy.optimize import minimize
 
@@ -221,7 +224,7 @@ def brute_decomposition(hlm) -> tuple[str, float | None]:
 
 def storm_pmax(prism_text: str) -> float:
     """Pmax=? [F "goal"] by Storm, with an exact-enough solver (policy iteration, precision 1e-12)."""
-    stormpy = pytest.importorskip("stormpy")
+    import stormpy
     import stormpy.environments as E
 
     with tempfile.NamedTemporaryFile("w", suffix=".prism", delete=False) as f:
@@ -239,6 +242,95 @@ def storm_pmax(prism_text: str) -> float:
         return float(res.get_value(model.initial_states[0]))
     finally:
         Path(path).unlink(missing_ok=True)
+
+
+# ---------------------------------------------------------------- oracles: tabular subtasks
+
+
+def _exit_mask(mdp, exit_states) -> np.ndarray:
+    """The exit set as a mask over MDP states, lava removed (lava fails even inside an exit set)."""
+    mask = np.zeros(mdp.n_states, bool)
+    mask[[mdp.index[s] for s in exit_states]] = True
+    return mask & ~mdp.absorbing
+
+
+def reach_within(mdp, policies, exit_states, horizon: int) -> np.ndarray:
+    """P^s(reach the exit set within `horizon` steps | pi) for a (B, S, A) batch of policies: shape (B, S).
+
+    From the raw (S, A, K) tables, not vcrl.verify: one block-diagonal CSR
+    matrix P_pi over B x S states with one entry per (s, a, k) (repeated
+    successors stay separate entries, which a matrix-vector product sums),
+    and the backward recursion V_0 = 1_F, V_k = P_pi V_{k-1} + 1_F, with the
+    rows of exit and lava states zeroed so that they keep 1 and 0.
+    """
+    pi = np.asarray(policies, dtype=float)
+    if pi.ndim == 2:
+        pi = pi[None]
+    b_n, (n, a, k) = len(pi), mdp.next_states.shape
+    exit_mask = _exit_mask(mdp, exit_states)
+    transient = ~exit_mask & ~mdp.absorbing
+    data = pi[:, :, :, None] * mdp.probs[None] * transient[None, :, None, None]
+    cols = mdp.next_states[None].astype(np.int64) + (np.arange(b_n, dtype=np.int64) * n)[:, None, None, None]
+    width = a * k
+    matrix = sp.csr_matrix(
+        (
+            data.ravel(),
+            np.ascontiguousarray(np.broadcast_to(cols, data.shape)).ravel(),
+            np.arange(0, b_n * n * width + 1, width),
+        ),
+        shape=(b_n * n, b_n * n),
+    )
+    start = np.tile(exit_mask.astype(float), b_n)
+    value = start
+    for _ in range(int(horizon)):
+        value = matrix @ value + start
+    return value.reshape(b_n, n)
+
+
+def storm_bounded_pmax(mdp, subtasks) -> dict:
+    """sigma*(s) = Pmax=? [F<=T "exit"] by Storm on the PRISM export, for every MDP state.
+
+    `subtasks` maps a name to (exit states, horizon); lava states are left out
+    of the exit label (lava wins) and are absorbing in the export. The model is
+    built once, with one label per subtask. Returns name -> (S,) array.
+    """
+    import stormpy
+
+    from vcrl.envs.export import mdp_to_prism
+
+    lava = {mdp.states[i] for i in np.flatnonzero(mdp.absorbing)}
+    names = {name: f"exit{i}" for i, name in enumerate(subtasks)}
+    labels = {names[name]: [s for s in exit_ if s not in lava] for name, (exit_, _) in subtasks.items()}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "mdp.prism"
+        path.write_text(mdp_to_prism(mdp, labels=labels))
+        program = stormpy.parse_prism_program(str(path))
+    opts = stormpy.BuilderOptions()
+    opts.set_build_state_valuations(True)
+    opts.set_build_all_labels()
+    model = stormpy.build_model(program, options=opts)
+    var = program.get_module("env").get_integer_variable("s").expression_variable
+    index = np.array([model.state_valuations.get_value(sid, var) for sid in range(model.nr_states)])
+    assert sorted(index) == list(range(mdp.n_states))
+    out = {}
+    for name, (_, horizon) in subtasks.items():
+        prop = stormpy.parse_properties(f'Pmax=? [F<={int(horizon)} "{names[name]}"]', program)[0]
+        result = stormpy.model_checking(model, prop)
+        values = np.empty(mdp.n_states)
+        values[index] = [result.get_value(sid) for sid in range(model.nr_states)]
+        out[name] = values
+    return out
+
+
+def storm_caps(layout) -> dict:
+    """inf over I_c of sigma*_c per subsystem of a layout (name or path), by `storm_bounded_pmax`."""
+    from vcrl.envs.layout import load_layout
+    from vcrl.envs.tabular import tabular_model
+
+    lay = load_layout(layout)
+    mdp, spec = tabular_model(lay), lay.spec()
+    values = storm_bounded_pmax(mdp, {c.name: (c.exit, c.horizon) for c in spec.subsystems})
+    return {c.name: float(min(values[c.name][mdp.index[s]] for s in c.entry)) for c in spec.subsystems}
 
 
 # ---------------------------------------------------------------- CLI

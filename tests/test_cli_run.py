@@ -13,11 +13,11 @@ import json
 import pytest
 from test_icrl_common import (
     DATA,
+    ROUTES,
     TWO_ROOMS,
     check_run,
     main_inprocess,
     read_summary,
-    ROUTES,
     run_vcrl,
     write_yaml,
 )
@@ -82,7 +82,9 @@ BAD_CONFIGS = [
 ]
 
 
-@pytest.mark.parametrize(("config", "needle"), BAD_CONFIGS, ids=lambda x: str(x)[:40] if not isinstance(x, str) else None)
+@pytest.mark.parametrize(
+    ("config", "needle"), BAD_CONFIGS, ids=lambda x: str(x)[:40] if not isinstance(x, str) else None
+)
 def test_bad_config_values(tmp_path, config, needle):
     cfg = write_yaml(tmp_path / "config.yaml", config)
     out = tmp_path / "run"
@@ -90,7 +92,9 @@ def test_bad_config_values(tmp_path, config, needle):
     # (except where the trainer is what is tested: the trainer key, and PPO's own failure)
     ppo_only = isinstance(config, dict) and "trainer" in config
     trainer = [] if ppo_only else ["--trainer", "optimal"]
-    rc, stdout, stderr = main_inprocess("run", TWO_ROOMS, *trainer, "--config", cfg, "--out", out, "--json", "--no-report")
+    rc, stdout, stderr = main_inprocess(
+        "run", TWO_ROOMS, *trainer, "--config", cfg, "--out", out, "--json", "--no-report"
+    )
     assert_one_line_error(rc, stdout, stderr, needle)
     assert not out.exists()  # nothing is written before the configuration is valid
 
@@ -123,7 +127,9 @@ def test_unreadable_config_files(tmp_path, text, needle):
     ],
 )
 def test_bad_options(tmp_path, args, needle):
-    rc, stdout, stderr = main_inprocess("run", TWO_ROOMS, "--trainer", "optimal", *args, "--out", tmp_path / "run", "--no-report")
+    rc, stdout, stderr = main_inprocess(
+        "run", TWO_ROOMS, "--trainer", "optimal", *args, "--out", tmp_path / "run", "--no-report"
+    )
     assert_one_line_error(rc, stdout, stderr, needle)
     assert not (tmp_path / "run").exists()
 
@@ -132,7 +138,9 @@ def test_empty_config_file_is_the_defaults(tmp_path):
     cfg = tmp_path / "empty.yaml"
     cfg.write_text("")
     out = tmp_path / "run"
-    rc, stdout, stderr = main_inprocess("run", TWO_ROOMS, "--trainer", "optimal", "--config", cfg, "--out", out, "--json", "--no-report")
+    rc, stdout, stderr = main_inprocess(
+        "run", TWO_ROOMS, "--trainer", "optimal", "--config", cfg, "--out", out, "--json", "--no-report"
+    )
     assert rc == 0, stderr
     assert json.loads(stdout)["status"] == "satisfied"
 

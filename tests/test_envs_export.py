@@ -8,6 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import stormpy
 
 from vcrl.envs.export import export_mdp, export_prism, layout_labels, mdp_to_json, mdp_to_prism
 from vcrl.envs.layout import LayoutError, load_layout
@@ -28,7 +29,7 @@ def test_tabular_model_shape():
 
 def test_json_export():
     data = export_mdp("labyrinth")
-    json.loads(json.dumps(data))
+    assert json.loads(json.dumps(data)) == data  # plain JSON data, and lossless
     assert set(data) == {"states", "actions", "transitions", "absorbing"}
     assert data["actions"] == ["left", "right", "forward"]
     assert [tuple(s) for s in data["states"]] == list(LAB.states)
@@ -49,7 +50,6 @@ def test_json_export():
 
 
 def test_prism_builds_with_stormpy_and_matches(tmp_path):
-    stormpy = pytest.importorskip("stormpy")
     mdp = tabular_model(LAB)
     path = tmp_path / "labyrinth.prism"
     path.write_text(export_prism(LAB))
@@ -84,7 +84,6 @@ def test_prism_builds_with_stormpy_and_matches(tmp_path):
 
 
 def test_prism_with_an_initial_state_builds_the_reachable_part(tmp_path):
-    stormpy = pytest.importorskip("stormpy")
     mdp = tabular_model(LAB)
     path = tmp_path / "init.prism"
     path.write_text(mdp_to_prism(mdp, initial=LAB.initial_state))

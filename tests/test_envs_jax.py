@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -12,9 +13,16 @@ import pytest
 from vcrl.envs import jax_env as je
 from vcrl.envs.layout import load_layout
 from vcrl.envs.minigrid_env import LabyrinthEnv
-from vcrl.envs.tabular import slip_matrix, tabular_model
+from vcrl.envs.tabular import tabular_model
 
 LAB = load_layout("labyrinth")
+
+# slip[a, b] at p = 0.3, by hand: paper keeps the chosen action w.p. 0.7 and gives 0.3 / 2 = 0.15 to each
+# other; uniform redraws from all three w.p. 0.3, so 0.7 + 0.3 / 3 = 0.8 and 0.1 each other
+SLIP_03 = {
+    "paper": np.array([[0.7, 0.15, 0.15], [0.15, 0.7, 0.15], [0.15, 0.15, 0.7]]),
+    "uniform": np.array([[0.8, 0.1, 0.1], [0.1, 0.8, 0.1], [0.1, 0.1, 0.8]]),
+}
 
 
 def frequency_ok(counts, probs, n) -> bool:
@@ -28,8 +36,7 @@ def test_runs_on_cpu():
 
 def test_params_are_arrays_of_one_shape_for_every_subsystem():
     shapes = {
-        name: jax.tree.map(lambda a: (a.shape, a.dtype), je.make_params(LAB, name))
-        for name in (*LAB.names, None)
+        name: jax.tree.map(lambda a: (a.shape, a.dtype), je.make_params(LAB, name)) for name in (*LAB.names, None)
     }
     assert len({str(s) for s in shapes.values()}) == 1
     p = je.make_params(LAB, "c9")
@@ -71,8 +78,10 @@ def test_switching_subsystem_or_layout_does_not_recompile():
     other = replace(LAB, rows=rows, convention="uniform", slip=0.3)
     f(key, je.make_params(other, "c4", horizon=7)).block_until_ready()
     assert len(traces) == 1
-    if hasattr(f, "_cache_size"):  # a private JAX helper: the count of compiled versions
-        assert f._cache_size() == 1
+    assert f._cache_size() == 1  # a private JAX helper (present in the pinned range): compiled versions
+    # negative control: a layout of another shape does compile again, and the counters see it
+    f(key, je.make_params(load_layout(Path(__file__).parent / "data" / "two-rooms.yaml"), "a")).block_until_ready()
+    assert len(traces) == 2 and f._cache_size() == 2
 
 
 def test_jit_vmap_and_plain_calls_agree():
@@ -91,12 +100,15 @@ def test_jit_vmap_and_plain_calls_agree():
 @pytest.mark.parametrize("convention", ["paper", "uniform"])
 def test_slip_sampling_follows_the_slip_matrix(convention):
     params = je.make_params(LAB, convention=convention, slip=0.3)
-    p = slip_matrix(0.3, convention)
+    p = SLIP_03[convention]
+    wrong = SLIP_03["uniform" if convention == "paper" else "paper"]
     n = 50_000
     keys = jax.random.split(jax.random.key(2), n)
     for a in range(3):
         b = jax.vmap(je.sample_action, in_axes=(0, None, None))(keys, jnp.int32(a), params)
-        assert frequency_ok(np.bincount(np.asarray(b), minlength=3), p[a], n)
+        counts = np.bincount(np.asarray(b), minlength=3)
+        assert frequency_ok(counts, p[a], n)
+        assert not frequency_ok(counts, wrong[a], n)  # negative control: 5 standard errors (~0.01) < 0.1
 
 
 def test_reset_follows_the_start_distribution():
@@ -108,7 +120,8 @@ def test_reset_follows_the_start_distribution():
     obs = np.asarray(obs)
     counts = [int(np.all(obs == np.array(s), axis=1).sum()) for s in weights]
     assert counts[1] == 0 and sum(counts) == n
-    assert frequency_ok(counts, np.array([0.25, 0.0, 0.75]), n)
+    assert frequency_ok(counts, np.array([0.25, 0.0, 0.75]), n)  # weights 1 : 0 : 3
+    assert not frequency_ok(counts, np.array([0.5, 0.0, 0.5]), n)  # negative control: the unweighted draw
 
 
 def test_step_autoreset():
@@ -140,6 +153,12 @@ def test_observations_match_minigrid():
     state = je.EnvState(xs, ys, ds, jnp.zeros_like(xs))
     assert np.array_equal(np.asarray(je.state_index(state, params)), np.arange(mdp.n_states))
     hot = np.asarray(je.onehot(state, params))
+    # by hand: one-hot of x, then y, then d, concatenated (20 + 20 + 4 entries)
+    want = np.zeros_like(hot)
+    want[np.arange(mdp.n_states), xs] = 1
+    want[np.arange(mdp.n_states), 20 + np.asarray(ys)] = 1
+    want[np.arange(mdp.n_states), 40 + np.asarray(ds)] = 1
+    assert np.array_equal(hot, want)
     env = LabyrinthEnv(LAB, observation="onehot")
     env.reset(seed=0)
     for i in range(0, mdp.n_states, 37):

@@ -12,7 +12,14 @@ from minigrid.core.world_object import Door, Goal, Lava, Wall
 
 from vcrl.envs.layout import load_layout
 from vcrl.envs.minigrid_env import ENV_ID, OBSERVATIONS, LabyrinthEnv
-from vcrl.envs.tabular import slip_matrix, tabular_model
+from vcrl.envs.tabular import tabular_model
+
+# slip[a, b] at p = 0.3, by hand: paper keeps the chosen action w.p. 0.7 and gives 0.3 / 2 = 0.15 to each
+# other; uniform redraws from all three w.p. 0.3, so 0.7 + 0.3 / 3 = 0.8 and 0.1 each other
+SLIP_03 = {
+    "paper": np.array([[0.7, 0.15, 0.15], [0.15, 0.7, 0.15], [0.15, 0.15, 0.7]]),
+    "uniform": np.array([[0.8, 0.1, 0.1], [0.1, 0.8, 0.1], [0.1, 0.1, 0.8]]),
+}
 
 
 def frequency_ok(counts: np.ndarray, probs: np.ndarray, n: int) -> bool:
@@ -75,8 +82,11 @@ def test_start_weights():
     env = LabyrinthEnv(subsystem="c0", start_weights=states)
     env.reset(seed=1)
     n = 4000
-    hits = sum(env.reset()[1]["state"] == (2, 2, 1) for _ in range(n))
-    assert frequency_ok(np.array([hits]), np.array([0.75]), n)
+    starts = [env.reset()[1]["state"] for _ in range(n)]
+    assert set(starts) == set(states)
+    hits = sum(s == (2, 2, 1) for s in starts)
+    assert frequency_ok(np.array([hits]), np.array([0.75]), n)  # weights 1 : 3
+    assert not frequency_ok(np.array([hits]), np.array([0.5]), n)  # negative control: the unweighted draw
 
 
 def test_exit_gives_reward_and_ends():
@@ -145,11 +155,13 @@ def test_observations_agree():
 def test_slip_sampling_follows_the_slip_matrix(convention):
     env = LabyrinthEnv(slip=0.3, convention=convention)
     env.reset(seed=3)
-    p = slip_matrix(0.3, convention)
+    p = SLIP_03[convention]
+    wrong = SLIP_03["uniform" if convention == "paper" else "paper"]
     n = 6000
     for a in range(3):
         counts = np.bincount([env.sample_action(a) for _ in range(n)], minlength=3)
         assert frequency_ok(counts, p[a], n), (a, counts)
+        assert not frequency_ok(counts, wrong[a], n), (a, counts)  # negative control: 5 se (~0.026) < 0.1
 
 
 def test_seeded_trajectories_repeat():

@@ -14,18 +14,19 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from scipy.stats import binom, norm  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.stats import binom, norm
 
-from vcrl.envs import jax_env as je  # noqa: E402
-from vcrl.envs.layout import load_layout  # noqa: E402
-from vcrl.envs.tabular import tabular_model  # noqa: E402
-from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig  # noqa: E402
-from vcrl.learn.rollout import rollout_counts  # noqa: E402
-from vcrl.verify.estimate import (  # noqa: E402
+from vcrl.envs import jax_env as je
+from vcrl.envs.layout import load_layout
+from vcrl.envs.tabular import tabular_model
+from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig
+from vcrl.learn.rollout import rollout_counts
+from vcrl.verify import subtask_success
+from vcrl.verify.estimate import (
     Estimate,
     clopper_pearson_lower,
     clopper_pearson_upper,
@@ -33,7 +34,6 @@ from vcrl.verify.estimate import (  # noqa: E402
     split_rollouts,
     subsystem_confidence,
 )
-from vcrl.verify.exact import subtask_success  # noqa: E402
 
 ALPHA_TEST = 1e-3  # significance of the one-sided coverage tests (a false alarm once in a thousand runs)
 
@@ -136,7 +136,13 @@ def test_estimate_from_counts_targets_the_worst_state():
     # the bound of the worst state alone covers the infimum, so no split across states is needed
     assert est.lower_bound == pytest.approx(clopper_pearson_lower(240, 300, 0.95))
     assert est.lower_bound < est.worst_mean < est.mean
-    assert (est.rollouts, est.steps, est.successes, est.trials, est.confidence) == (900, 1234, (290, 240, 299), (300,) * 3, 0.95)
+    assert (est.rollouts, est.steps, est.successes, est.trials, est.confidence) == (
+        900,
+        1234,
+        (290, 240, 299),
+        (300,) * 3,
+        0.95,
+    )
     assert set(est.to_dict()) >= {"mean", "worst_mean", "lower_bound", "confidence", "rollouts", "steps"}
     one = estimate_from_counts([240], [300], 0.95)
     assert one.lower_bound == pytest.approx(clopper_pearson_lower(240, 300, 0.95))
@@ -173,8 +179,12 @@ def uniform_params():
 
     params = jax.tree_util.tree_map_with_path(zero_head, params)
     z = jnp.zeros(4, jnp.int32)
-    probs = ALGO.action_probs(params, je.onehot(je.EnvState(jnp.arange(1, 5), jnp.ones(4, jnp.int32), jnp.arange(4), z),
-                                                je.make_params(LAYOUT, "c0")))
+    probs = ALGO.action_probs(
+        params,
+        je.onehot(
+            je.EnvState(jnp.arange(1, 5), jnp.ones(4, jnp.int32), jnp.arange(4), z), je.make_params(LAYOUT, "c0")
+        ),
+    )
     assert np.array_equal(probs, np.full((4, 3), 1 / 3))
     return params
 
@@ -186,8 +196,9 @@ def test_coverage_with_real_rollouts(uniform_params):
     assert 0.1 < truth < 0.13
     reps, n, confidence = 200, 100, 0.9
     entry = np.array(sorted(c.entry), dtype=np.int32)
-    succ, steps = rollout_counts(ALGO, uniform_params, je.make_params(LAYOUT, "c0"), np.repeat(entry, reps, axis=0), n,
-                                 c.horizon, seed=11)
+    succ, steps = rollout_counts(
+        ALGO, uniform_params, je.make_params(LAYOUT, "c0"), np.repeat(entry, reps, axis=0), n, c.horizon, seed=11
+    )
     assert succ.shape == (reps,) and steps <= reps * n * c.horizon
     # the rollouts are Binomial(n, truth): their total agrees with the exact value
     total, trials = succ.sum(), reps * n

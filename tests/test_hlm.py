@@ -68,7 +68,6 @@ def test_labyrinth_state_count(lab):
 def test_labyrinth_goal_and_fail(lab):
     assert lab.states[lab.goal].kind == "goal"
     assert lab.states[lab.fail].kind == "fail"
-    assert lab.goal != lab.fail
     assert lab.states[lab.goal].states == TARGET
     assert lab.actions[lab.goal] == () and lab.actions[lab.fail] == ()
     # Every mentioned labyrinth state lies in some entry set or the target: the failure class holds none.
@@ -88,6 +87,8 @@ def test_labyrinth_classes_and_available_subsystems(lab):
         assert state in lab.states[s].states
         seen.add(s)
     assert len(seen) == 10
+    # the ten classes, the goal and the failure class are all of the HLM's states, each once
+    assert sorted(seen | {lab.goal, lab.fail}) == list(range(lab.n_states))
     assert lab.initial == lab.class_of((1, 1, 0))
 
 
@@ -157,7 +158,9 @@ def test_multi_state_entry_sets_split_into_classes():
 
 
 def test_states_with_equal_entry_membership_share_a_class():
-    d = spec_dict([sub("a", ["s0", "x", "y"], ["m1", "m2"]), sub("b", ["s0", "x", "y"], ["g"]), sub("c", ["m1", "m2"], ["g"])])
+    d = spec_dict(
+        [sub("a", ["s0", "x", "y"], ["m1", "m2"]), sub("b", ["s0", "x", "y"], ["g"]), sub("c", ["m1", "m2"], ["g"])]
+    )
     h = build_hlm(spec_from_dict(d))
     assert h.class_of("s0") == h.class_of("x") == h.class_of("y")
     assert h.class_of("m1") == h.class_of("m2") != h.class_of("s0")
@@ -167,7 +170,14 @@ def test_states_with_equal_entry_membership_share_a_class():
 
 
 def test_exit_into_failure_class():
-    d = spec_dict([sub("a", ["s0"], ["pit"]), sub("b", ["s0"], ["m"]), sub("c", ["m"], ["g"]), sub("d", ["m"], ["lava1", "lava2"])])
+    d = spec_dict(
+        [
+            sub("a", ["s0"], ["pit"]),
+            sub("b", ["s0"], ["m"]),
+            sub("c", ["m"], ["g"]),
+            sub("d", ["m"], ["lava1", "lava2"]),
+        ]
+    )
     h = build_hlm(spec_from_dict(d))
     assert int(h.succ[h.index["a"]]) == h.fail
     assert int(h.succ[h.index["d"]]) == h.fail
@@ -221,8 +231,11 @@ def test_bounds_arrays():
 
 
 def test_params_from_mapping_and_errors(lab):
-    p = {n: 0.5 for n in lab.names}
-    assert list(lab.params(p)) == [0.5] * 12
+    # distinct values, so that a permuted mapping would show: c<k> -> k / 100, in the table's order
+    p = {n: int(n[1:]) / 100 for n in lab.names}
+    assert list(lab.params(p)) == [int(n[1:]) / 100 for n in TABLE]
+    assert [lab.params(p)[lab.index[n]] for n in TABLE] == [k / 100 for k in range(12)]
+    assert list(lab.params([0.5] * 12)) == [0.5] * 12  # a sequence is taken as is
     del p["c3"]
     with pytest.raises(KeyError, match="c3"):
         lab.params(p)
@@ -235,7 +248,10 @@ def test_build_hlm_validates():
 
     bad = Spec(
         Task("s0", frozenset({"g"})),
-        (Subsystem("a", frozenset({"s0"}), frozenset({"m", "n"}), 3), Subsystem("b", frozenset({"m"}), frozenset({"g"}), 3)),
+        (
+            Subsystem("a", frozenset({"s0"}), frozenset({"m", "n"}), 3),
+            Subsystem("b", frozenset({"m"}), frozenset({"g"}), 3),
+        ),
     )
     with pytest.raises(CompositionError):
         build_hlm(bad)

@@ -34,11 +34,6 @@ ROUTES = {
     "labyrinth-left": (("c0", "c4", "c5", "c9"),),
 }
 
-SUMMARY_KEYS = {
-    "status", "seed", "iterations", "total_steps", "estimation_steps", "wall_time_s", "delta", "path",
-    "predicted_success", "guaranteed_success", "confidence", "empirical_success", "exact_success", "subsystems",
-}
-SUBSYSTEM_KEYS = {"requirement", "estimate", "lower_bound", "steps", "capped"}
 TIME_KEYS = {"wall_time_s", "train_steps_per_s", "elapsed_s", "created"}
 TOL = 1e-9
 
@@ -101,9 +96,43 @@ def read_summary(run: Path) -> dict:
 
 
 def read_iterations(run: Path) -> list[dict]:
+    """iterations.jsonl, each line validated against its JSON Schema; returned without schema_version."""
     text = (run / "iterations.jsonl").read_text()
     assert text == "" or text.endswith("\n"), "iterations.jsonl ends in the middle of a line"
-    return [json.loads(line) for line in text.splitlines()]
+    lines = [json.loads(line) for line in text.splitlines()]
+    for line in lines:
+        validate(line, "iteration")
+        assert line.pop("schema_version") == 2
+    return lines
+
+
+def read_state(run: Path) -> dict:
+    state = json.loads((run / "state.json").read_text())
+    validate(state, "state")
+    return state
+
+
+# ---------------------------------------------------------------- the records' JSON Schemas (docs/schemas)
+
+SCHEMAS = REPO / "docs" / "schemas"
+
+
+def _registry():
+    from referencing import Registry, Resource
+
+    resources = []
+    for f in sorted(SCHEMAS.glob("*.schema.json")):
+        schema = json.loads(f.read_text())
+        resources.append((schema["$id"], Resource.from_contents(schema)))
+    return Registry().with_resources(resources)
+
+
+def validate(obj, name: str) -> None:
+    """Validate a record against docs/schemas/<name>.schema.json (raises jsonschema.ValidationError)."""
+    import jsonschema
+
+    schema = json.loads((SCHEMAS / f"{name}.schema.json").read_text())
+    jsonschema.Draft202012Validator(schema, registry=_registry()).validate(obj)
 
 
 def strip_times(obj):
@@ -161,37 +190,34 @@ def certified(sub: dict, capability_bounds: bool) -> float:
 
 
 def check_summary_form(s: dict, names: list[str]) -> None:
-    assert SUMMARY_KEYS <= set(s), SUMMARY_KEYS - set(s)
-    assert s["status"] in ("satisfied", "infeasible", "budget_exhausted")
-    assert isinstance(s["reason"], str) and s["reason"]
-    for k in ("seed", "iterations", "total_steps", "estimation_steps"):
-        assert isinstance(s[k], int) and not isinstance(s[k], bool) and s[k] >= 0, k
-    assert isinstance(s["wall_time_s"], float) and s["wall_time_s"] >= 0
-    assert 0.0 <= s["delta"] <= 1.0
-    assert isinstance(s["path"], list) and all(isinstance(n, str) and n in names for n in s["path"])
-    for k in ("predicted_success", "guaranteed_success"):
-        assert 0.0 <= s[k] <= 1.0 + TOL, k
-    emp = s["empirical_success"]
-    assert set(emp) >= {"mean", "lower", "upper", "rollouts"}
-    assert 0.0 <= emp["lower"] <= emp["mean"] <= emp["upper"] <= 1.0
-    assert isinstance(emp["rollouts"], int) and emp["rollouts"] > 0
+    """The summary's form is its JSON Schema; beyond it, its names are the layout's."""
+    validate(s, "summary")
+    assert all(n in names for n in s["path"])
     assert list(s["subsystems"]) == names
-    for n, sub in s["subsystems"].items():
-        assert SUBSYSTEM_KEYS <= set(sub), (n, SUBSYSTEM_KEYS - set(sub))
-        assert isinstance(sub["capped"], bool)
-        assert isinstance(sub["steps"], int) and sub["steps"] >= 0
-        assert 0.0 <= sub["estimate"] <= 1.0 and 0.0 <= sub["lower_bound"] <= 1.0
+    emp = s["empirical_success"]
+    assert emp["lower"] <= emp["mean"] <= emp["upper"]
 
 
-def check_run(run: Path, *, routes, n_train: int, n_max: int, budget: int | None = None, rollouts: int,
-              capability_bounds: bool = True, exact: bool = True, estimator: str = "exact") -> tuple[dict, list[dict]]:
+def check_run(
+    run: Path,
+    *,
+    routes,
+    n_train: int,
+    n_max: int,
+    budget: int | None = None,
+    rollouts: int,
+    capability_bounds: bool = True,
+    exact: bool = True,
+    estimator: str = "exact",
+) -> tuple[dict, list[dict]]:
     """Every invariant of a finished run directory; returns (summary, iteration lines)."""
     s = read_summary(run)
     config = yaml.safe_load((run / "config.yaml").read_text())
+    validate(config, "config")
     names = [c["name"] for c in yaml.safe_load(config["layout"]["text"])["subsystems"]]
     check_summary_form(s, names)
     lines = read_iterations(run)
-    state = json.loads((run / "state.json").read_text())
+    state = read_state(run)
     assert state["status"] == s["status"] and state["iteration"] == s["iterations"]
     assert strip_times(state["history"]) == strip_times(lines)
     budget = budget if budget is not None else 12 * n_max
@@ -208,7 +234,10 @@ def check_run(run: Path, *, routes, n_train: int, n_max: int, budget: int | None
     else:
         assert s["confidence"] == config["loop"]["confidence"]
 
-    prev = {n: {"lower_bound": 0.0, "capped": False, "steps": 0, "optimal": s["subsystems"][n].get("optimal")} for n in names}
+    prev = {
+        n: {"lower_bound": 0.0, "capped": False, "steps": 0, "optimal": s["subsystems"][n].get("optimal")}
+        for n in names
+    }
     total = 0
     for r in lines:
         subs = r["subsystems"]
@@ -278,7 +307,9 @@ def check_run(run: Path, *, routes, n_train: int, n_max: int, budget: int | None
         assert s["total_steps"] == budget  # spent to the last step, not beyond
     # checkpoints: one policy file per trained subsystem, named by its steps
     files = sorted(f.name for f in (run / "policies").glob("*.npz"))
-    assert files == sorted(f"{n}-{s['subsystems'][n]['steps']:010d}.npz" for n in names if s["subsystems"][n]["steps"] > 0)
+    assert files == sorted(
+        f"{n}-{s['subsystems'][n]['steps']:010d}.npz" for n in names if s["subsystems"][n]["steps"] > 0
+    )
     return s, lines
 
 

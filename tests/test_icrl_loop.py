@@ -10,6 +10,7 @@ after SIGKILL at random moments.
 from __future__ import annotations
 
 import json
+import math
 import random
 import signal
 import subprocess
@@ -68,24 +69,27 @@ def test_labyrinth_optimal_invariants(labyrinth_run):
     # the first plan is the left route (as in the paper)
     assert lines[0]["planned_route"] == list(LEFT)
     c4 = s["subsystems"]["c4"]
-    if c4["capped"]:
-        # measured: the oracle's c4 policy (greedy in discounted Q-values) stays at 0.939 < its requirement, is
-        # trained until capped (10 x N_train), and the plan is refined to the right route, as in the paper
-        assert c4["steps"] == 500_000 and [r["trained"] for r in lines].count("c4") == 10
-        assert c4["lower_bound"] < lines[0]["requirements"]["c4"]
-        assert s["path"] == list(RIGHT)
-        first_right = next(r for r in lines if r["planned_route"] == list(RIGHT))
-        assert first_right["iteration"] > max(i for i, r in enumerate(lines, 1) if r["trained"] == "c4")
-    else:  # an oracle good enough for c4 satisfies the left route without any refinement
-        assert s["path"] == list(LEFT) and all(r["planned_route"] == list(LEFT) for r in lines)
+    # The oracle is deterministic, so the run has one story.  Its c4 policy is stationary (greedy with T_c
+    # steps to go) and cannot match sigma*_c4 = 0.9877, which needs the steps left: it gets 0.9755, below the
+    # first requirement 0.95 ** (1/4) = 0.98726.  But the left route's other subsystems are near 1, so the
+    # product of the four exact values clears 0.95 and the left route is satisfied without a refinement.
+    assert lines[0]["requirements"]["c4"] == pytest.approx(0.95**0.25, abs=1e-9)
+    assert c4["exact"] < 0.95**0.25 < c4["optimal"] and not c4["capped"]
+    left_exact = [s["subsystems"][n]["exact"] for n in LEFT]
+    assert math.prod(left_exact) >= 0.95
+    assert s["path"] == list(LEFT) and all(r["planned_route"] == list(LEFT) for r in lines)
+    assert [r["trained"] for r in lines] == list(LEFT)  # one N_train each, in order of the largest gap
     assert s["guaranteed_success"] >= 0.95 and s["exact_success"] >= s["guaranteed_success"] - 1e-9
-    # capability bounds are sigma* from value iteration (measured independently: c0 0.9973, c4 0.9877, c5 0.9939)
+    # capability bounds are inf over I_c of sigma*_c: Storm computes them independently, Pmax=? [F<=T_c "exit_c"]
+    # on the PRISM export of the layout's tabular model (c0 0.9973, c4 0.9877, c5 0.9939, the others 1 to 1e-6)
+    from conftest import storm_caps
+
     opt = {n: v["optimal"] for n, v in s["subsystems"].items()}
-    assert opt["c0"] == pytest.approx(0.9973, abs=1e-4)
-    assert opt["c4"] == pytest.approx(0.9877, abs=1e-4)
-    assert opt["c5"] == pytest.approx(0.9939, abs=1e-4)
-    for n in ("c1", "c2", "c3", "c6", "c7", "c8", "c9", "c10", "c11"):
-        assert opt[n] == pytest.approx(1.0, abs=1e-6), n
+    storm = storm_caps("labyrinth")
+    assert set(opt) == set(storm)
+    for n, cap in storm.items():
+        assert opt[n] == pytest.approx(cap, abs=1e-9), n
+    assert (round(storm["c0"], 4), round(storm["c4"], 4), round(storm["c5"], 4)) == (0.9973, 0.9877, 0.9939)
     for n, v in s["subsystems"].items():
         if v["exact"] is not None:
             assert v["exact"] <= v["optimal"] + 1e-9, n  # no policy beats sigma*
@@ -108,7 +112,9 @@ def test_same_seed_same_run_and_other_seed(labyrinth_run, tmp_path):
 def test_rollout_estimator_certifies_with_confidence(tmp_path):
     """estimator: rollouts plans with Clopper-Pearson lower bounds; the summary then states its confidence."""
     s, run = run_optimal(tmp_path, TWO_ROOMS, "cp", config={"loop": {"estimator": "rollouts", "n_train": 10_000}})
-    s, lines = check_run(run, routes=ROUTES["two-rooms"], n_train=10_000, n_max=500_000, rollouts=300, estimator="rollouts")
+    s, lines = check_run(
+        run, routes=ROUTES["two-rooms"], n_train=10_000, n_max=500_000, rollouts=300, estimator="rollouts"
+    )
     assert s["status"] == "satisfied" and s["confidence"] == 0.95
     for n in s["path"]:
         v = s["subsystems"][n]
@@ -139,13 +145,23 @@ def test_infeasible_from_the_start_tight_horizons(tmp_path):
     s, lines = check_run(run, routes=ROUTES["two-rooms"], n_train=50_000, n_max=500_000, rollouts=300)
     assert s["status"] == "infeasible" and s["iterations"] == 0 and s["total_steps"] == 0
     reason = s["reason"]
-    assert "a-b at most" in reason and "c-d at most" in reason
-    assert reason.startswith("the upper bounds allow at most 0.53464")
+    # each route's cap is the product of its sigma* caps, here from Storm on the layout's PRISM export
+    # (a-b 0.53464, c-d 0.48163, as quoted in two-rooms-tight.yaml)
+    import re
+
+    from conftest import storm_caps
+
+    storm = storm_caps(DATA / "two-rooms-tight.yaml")
+    ab, cd = storm["a"] * storm["b"], storm["c"] * storm["d"]
+    assert (round(ab, 5), round(cd, 5)) == (0.53464, 0.48163)
+    best = re.match(r"the upper bounds allow at most ([0-9.e+-]+) < ", reason)
+    assert best and float(best.group(1)) == pytest.approx(max(ab, cd), abs=1e-9), reason
     # the blocking subsystems of each route are named
-    assert "a-b at most 0.53464" in reason and "c-d at most 0.48163" in reason
+    routes = dict(re.findall(r"(a-b|c-d) at most ([0-9.e+-]+)", reason))
+    assert float(routes["a-b"]) == pytest.approx(ab, abs=1e-9) and float(routes["c-d"]) == pytest.approx(cd, abs=1e-9)
     assert "(capped by a, b)" in reason and "(capped by c, d)" in reason
     opt = {n: v["optimal"] for n, v in s["subsystems"].items()}
-    assert opt["a"] * opt["b"] == pytest.approx(0.53464, abs=1e-5) and opt["c"] * opt["d"] == pytest.approx(0.48163, abs=1e-5)
+    assert opt["a"] * opt["b"] == pytest.approx(ab, abs=1e-9) and opt["c"] * opt["d"] == pytest.approx(cd, abs=1e-9)
     assert all(v["requirement"] is None for v in s["subsystems"].values())
     assert not list((run / "policies").glob("*.npz"))
 
@@ -169,8 +185,9 @@ def test_infeasible_left_route_with_and_without_capability_bounds(tmp_path, boun
     lay = layout_variant(tmp_path, LABYRINTH, "labyrinth-left", keep=LEFT)
     loop = {"n_train": 50_000, "n_max": 100_000, "capability_bounds": bounds, "rollouts": 100, "estimate_rollouts": 100}
     s, run = run_optimal(tmp_path, lay, "left", "--delta", "0.01", config={"loop": loop})
-    s, lines = check_run(run, routes=ROUTES["labyrinth-left"], n_train=50_000, n_max=100_000, rollouts=100,
-                         capability_bounds=bounds)
+    s, lines = check_run(
+        run, routes=ROUTES["labyrinth-left"], n_train=50_000, n_max=100_000, rollouts=100, capability_bounds=bounds
+    )
     assert s["status"] == "infeasible"
     assert "c0-c4-c5-c9 at most" in s["reason"]
     if bounds:

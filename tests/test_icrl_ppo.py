@@ -54,7 +54,10 @@ def runs(tmp_path_factory, jax_cache):  # noqa: F811
     a = tmp / "A"
     proc = subprocess.Popen(
         vcrl_cmd("run", TWO_ROOMS, "--config", cfg, "--delta", DELTA, "--out", a, "--json", "--no-report"),
-        cwd=REPO, env=cli_env(jax_cache), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        cwd=REPO,
+        env=cli_env(jax_cache),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     deadline = time.monotonic() + 240
     killed_at = None
@@ -74,8 +77,9 @@ def runs(tmp_path_factory, jax_cache):  # noqa: F811
 
 
 def test_end_to_end_satisfied(runs):
-    s, lines = check_run(runs.b, routes=ROUTES["two-rooms"], rollouts=LOOP["rollouts"], n_train=LOOP["n_train"],
-                         n_max=LOOP["n_max"])
+    s, lines = check_run(
+        runs.b, routes=ROUTES["two-rooms"], rollouts=LOOP["rollouts"], n_train=LOOP["n_train"], n_max=LOOP["n_max"]
+    )
     assert s["status"] == "satisfied", s["reason"]
     assert s["seed"] == 0 and s["delta"] == 0.03 and s["confidence"] is None
     assert tuple(s["path"]) in ROUTES["two-rooms"]
@@ -84,10 +88,15 @@ def test_end_to_end_satisfied(runs):
     assert s["estimation_steps"] > 0 and s["wall_time_s"] > 0
     # PPO trains whole rollouts of 8 x 64 = 512 steps
     assert all(r["steps_trained"] % 512 == 0 for r in lines)
-    # the optimality ratio sigma / sigma* of every trained subsystem
+    # the optimality ratio sigma / sigma* of every trained subsystem; none for the untrained ones
+    trained = [n for n, v in s["subsystems"].items() if v["steps"]]
+    assert set(trained) >= set(s["path"])
     for n, v in s["subsystems"].items():
-        if v["steps"]:
-            assert 0.0 <= v["optimality_ratio"] <= 1.0 + 1e-9 and v["exact"] <= v["optimal"] + 1e-9
+        if n in trained:
+            assert v["exact"] <= v["optimal"] + 1e-9
+            assert v["optimality_ratio"] == pytest.approx(v["exact"] / v["optimal"], rel=1e-12)
+        else:
+            assert v["exact"] is None and v["optimality_ratio"] is None
     config = yaml.safe_load((runs.b / "config.yaml").read_text())
     assert config["trainer"] == "ppo" and config["loop"]["n_train"] == LOOP["n_train"] and config["loop"]["seed"] == 0
     assert config["layout"]["text"] == TWO_ROOMS.read_text() and config["versions"]["jax"]
@@ -125,6 +134,8 @@ def test_verify_finished_run(runs, jax_cache):  # noqa: F811
         assert sub["steps"] == s["subsystems"][n]["steps"]
         if sub["trained"]:  # the saved policy is the one the loop verified
             assert sub["exact"] == pytest.approx(sub["recorded_exact"], abs=1e-9)
+        else:  # never trained, never estimated: nothing recorded to compare with
+            assert sub["recorded_exact"] is None and sub["steps"] == 0
         assert sub["rollouts"] == LOOP["estimate_rollouts"]
     # verification trains nothing and changes nothing
     assert read_summary(runs.b) == s
@@ -144,23 +155,67 @@ def test_baseline_monolithic_summary_form(runs, jax_cache):  # noqa: F811
     r = run_vcrl("baseline", "monolithic", TWO_ROOMS, "--max-steps", "2048", "--config", cfg, "--json", env=jax_cache)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert {"status", "seed", "total_steps", "wall_time_s", "delta", "exact_success", "guaranteed_success", "confidence"} <= set(out)
-    assert out["status"] in ("satisfied", "budget_exhausted")
+    assert {
+        "status",
+        "seed",
+        "total_steps",
+        "wall_time_s",
+        "delta",
+        "exact_success",
+        "guaranteed_success",
+        "confidence",
+    } <= set(out)
     assert out["seed"] == 0 and out["delta"] == 0.1 and out["confidence"] is None
     assert out["total_steps"] == 2048  # two chunks of N_train = 1024 (whole PPO rollouts)
-    assert 0.0 <= out["exact_success"] <= 1.0 and out["guaranteed_success"] == out["exact_success"]
-    assert (out["status"] == "satisfied") == (out["exact_success"] >= 0.9)
-    assert [c[0] for c in out["curve"]] == [1024, 2048]
+    curve = out["curve"]
+    assert [c[0] for c in curve] == [1024, 2048]
+    # the success at each check, recomputed without the baseline's code: the same PPO trained here in the
+    # same chunks, its task policy verified by dynamic programming written in the tests
+    expected = monolithic_reference(TWO_ROOMS, (1024, 1024), seed=0)
+    assert [c[1] for c in curve] == pytest.approx(expected, abs=1e-9)
+    assert out["exact_success"] == curve[-1][1]  # the last check is the reported success
+    assert out["guaranteed_success"] == pytest.approx(expected[-1], abs=1e-9)  # exact: its own certificate
+    # the stopping rule against the curve: it went on past the first check, so that one was below 1 - delta
+    assert expected[0] < 1 - out["delta"]
+    assert out["status"] == ("satisfied" if expected[-1] >= 1 - out["delta"] else "budget_exhausted")
     assert "monolithic PPO" in r.stderr
+
+
+def monolithic_reference(layout_path, chunks, seed: int) -> list[float]:
+    """Exact task success after each chunk of PPO training (paper defaults, index input, as the baseline's).
+
+    Built from vcrl.learn.ppo and the JAX environment directly; the task success of each policy
+    table is reach_oracle's dynamic programming, not vcrl.verify.
+    """
+    import jax.numpy as jnp
+    from reach_oracle import task_success
+
+    from vcrl.envs import jax_env as je
+    from vcrl.envs.layout import load_layout
+    from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig
+
+    lay = load_layout(layout_path)
+    n_states = len(lay.states)
+    start = lambda row, p: je.EnvState(row[0], row[1], row[2], jnp.zeros((), jnp.int32))
+    algo = PPO(FunctionalEnv(je.reset, je.step, je.state_index, start, n_actions=3, n_categories=n_states), PPOConfig())
+    params = je.make_params(lay, None)  # task mode: the initial state to the target, the task horizon
+    state, out = algo.init(params, seed), []
+    for n in chunks:
+        state = algo.train(state, params, n)
+        out.append(task_success(lay, algo.action_probs(state.params, jnp.arange(n_states, dtype=jnp.int32))))
+    return out
 
 
 def test_honest_infeasible_after_refinement(runs, jax_cache):  # noqa: F811
     cfg = write_yaml(runs.tmp / "c.yaml", {"loop": LOOP_C})
     c = runs.tmp / "C"
-    r = run_vcrl("run", TWO_ROOMS, "--config", cfg, "--delta", DELTA, "--out", c, "--json", "--no-report", env=jax_cache)
+    r = run_vcrl(
+        "run", TWO_ROOMS, "--config", cfg, "--delta", DELTA, "--out", c, "--json", "--no-report", env=jax_cache
+    )
     assert r.returncode == 0, r.stderr
-    s, lines = check_run(c, routes=ROUTES["two-rooms"], rollouts=LOOP["rollouts"], n_train=LOOP["n_train"],
-                         n_max=LOOP_C["n_max"])
+    s, lines = check_run(
+        c, routes=ROUTES["two-rooms"], rollouts=LOOP["rollouts"], n_train=LOOP["n_train"], n_max=LOOP_C["n_max"]
+    )
     assert s["status"] == "infeasible", s["reason"]
     reason = s["reason"]
     assert reason.startswith("the upper bounds allow at most ") and "< 0.97" in reason

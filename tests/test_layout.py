@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import copy
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import yaml
 
 from vcrl.envs.layout import FLOOR, LAVA, WALL, LayoutError, layout_from_dict, load_layout, start_distribution
+from vcrl.envs.tabular import tabular_model
 from vcrl.spec import CompositionError, Spec, SpecError, Task, load_spec, validate
 
 # The shared description of the discrete labyrinth (paper, Figures 2 and 3; Section 6.1).
@@ -28,6 +30,15 @@ TABLE = {
     "c10": ((16, 15, 1), (10, 17, 2)),
     "c11": ((10, 17, 2), "target"),
 }
+
+LABYRINTH_FILE = Path(__file__).resolve().parent.parent / "vcrl" / "envs" / "layouts" / "labyrinth.yaml"
+
+
+def raw_non_wall_cells(path: Path) -> set[tuple[int, int]]:
+    """(x, y) of every non-'#' character of a layout file's map, read with PyYAML (not vcrl)."""
+    rows = yaml.safe_load(path.read_text())["map"].splitlines()
+    return {(x, y) for y, row in enumerate(rows) for x, ch in enumerate(row) if ch != "#"}
+
 
 SMALL = {
     "name": "small",
@@ -61,7 +72,11 @@ def test_builtin_labyrinth_matches_the_paper():
     assert lay.initial_state == (1, 1, 0)
     assert lay.target == {(1, 18, d) for d in range(4)}
     assert (lay.slip, lay.convention) == (0.1, "paper")
-    assert len(lay.states) == 4 * int((lay.cells != WALL).sum())
+    # the states are every non-wall cell of the map file in each direction (266 cells, 1064 states)
+    cells = raw_non_wall_cells(LABYRINTH_FILE)
+    assert set(lay.states) == {(x, y, d) for x, y in cells for d in range(4)}
+    assert len(lay.states) == len(set(lay.states)) == 4 * len(cells) == 1064
+    assert {(x, y) for x in range(20) for y in range(20) if lay.cells[x, y] != WALL} == cells
     assert all(lay.cells[x, y] == LAVA for x, y in LAVA_CELLS)
     assert all(lay.cells[x, y] == FLOOR for x, y in DOORS)
     assert lay.names == tuple(TABLE)
@@ -105,7 +120,10 @@ def test_user_layout_file_and_shorthands(tmp_path):
     assert [c.horizon for c in lay.subsystems] == [20, 7]
     assert lay.task_horizon == 4 * 7 * 5
     spec = lay.spec()
-    assert isinstance(spec, Spec) and spec.task.initial_state == (1, 1, 0)
+    assert spec.task.initial_state == (1, 1, 0) and spec.task.target == lay.target
+    assert spec.names == ("a", "b")
+    assert spec.subsystem("b").entry == {(3, 2, d) for d in range(4)} and spec.subsystem("b").horizon == 7
+    assert spec.subsystem("a").exit == {(3, 2, 0)}
     assert load_layout(lay) is lay
 
 
@@ -142,7 +160,10 @@ BAD = [
     (small(map="#######\n#S.#..#\n#..D.G##\n#L.#..#\n#######"), r"ragged: row y=2 has 8 characters, row y=0 has 7"),
     (small(map="#######\n#S.#..#\n...D.G#\n#L.#..#\n#######"), r"border must be wall: \(x=0, y=2\)"),
     (small(map="#######\n#S.#.S#\n#..D.G#\n#L.#..#\n#######"), r"2 start cells"),
-    (small(map="#######\n#..#..#\n#..D.G#\n#L.#..#\n#######"), r"no 'initial_state' field and the map has no single 'S'"),
+    (
+        small(map="#######\n#..#..#\n#..D.G#\n#L.#..#\n#######"),
+        r"no 'initial_state' field and the map has no single 'S'",
+    ),
     (small(map="#######\n#S.#..#\n#..D..#\n#L.#..#\n#######"), r"target is 'goal' but the map has no goal cell"),
     (small(map=""), r"the map is empty"),
     (small(map="##\n##"), r"at least 3 x 3"),
@@ -151,30 +172,86 @@ BAD = [
     (small(initial_state=[2, 1, 0]), r"not on the start cell 'S' at \[1, 1\]"),
     (small(initial_state=[2, 1]), r"initial_state must be a state \[x, y, d\]"),
     (small(start_direction="up"), r"start_direction must be 0..3"),
-    (small(subsystems=[{"name": "a", "entry": [[3, 1, 0]], "exit": "target"}]), r"'a': entry state \[3, 1, 0\] is on a wall"),
-    (small(subsystems=[{"name": "a", "entry": "start", "exit": [[0, 0, 0]]}, {"name": "b", "entry": [[3, 2, 0]], "exit": "target"}]), r"'a': exit state \[0, 0, 0\] is on a wall"),
-    (small(subsystems=[{"name": "a", "entry": "start", "exit": [[1, 3, 0]]}, {"name": "b", "entry": [[3, 2, 0]], "exit": "target"}]), r"'a': exit state \[1, 3, 0\] is on lava"),
-    (small(subsystems=[{"name": "a", "entry": "start", "exit": [[9, 2, 0]]}]), r"\[9, 2, 0\] lies outside the 7 x 5 map"),
+    (
+        small(subsystems=[{"name": "a", "entry": [[3, 1, 0]], "exit": "target"}]),
+        r"'a': entry state \[3, 1, 0\] is on a wall",
+    ),
+    (
+        small(
+            subsystems=[
+                {"name": "a", "entry": "start", "exit": [[0, 0, 0]]},
+                {"name": "b", "entry": [[3, 2, 0]], "exit": "target"},
+            ]
+        ),
+        r"'a': exit state \[0, 0, 0\] is on a wall",
+    ),
+    (
+        small(
+            subsystems=[
+                {"name": "a", "entry": "start", "exit": [[1, 3, 0]]},
+                {"name": "b", "entry": [[3, 2, 0]], "exit": "target"},
+            ]
+        ),
+        r"'a': exit state \[1, 3, 0\] is on lava",
+    ),
+    (
+        small(subsystems=[{"name": "a", "entry": "start", "exit": [[9, 2, 0]]}]),
+        r"\[9, 2, 0\] lies outside the 7 x 5 map",
+    ),
     (small(subsystems=[{"name": "a", "entry": "start", "exit": [[2, 2, 4]]}]), r"\[2, 2, 4\] has direction 4"),
     (small(target=[[0, 2, 0]]), r"the target state \[0, 2, 0\] is on a wall"),
-    (small(target=[[4, 1, 0]], subsystems=[{"name": "a", "entry": "start", "exit": [[5, 2, 0]]}]), r"target set is not the exit set of any subsystem"),
-    (small(subsystems=[{"name": "a", "entry": "start", "exit": [[3, 2, 0], [3, 2, 1]]}, {"name": "b", "entry": [[3, 2, 0]], "exit": "target"}]), r"'a' and 'b' are not composable"),
-    (small(subsystems=[{"name": "a", "entry": [[2, 2, 0]], "exit": "target"}]), r"the initial state \(1, 1, 0\) lies in no subsystem's entry set"),
+    (
+        small(target=[[4, 1, 0]], subsystems=[{"name": "a", "entry": "start", "exit": [[5, 2, 0]]}]),
+        r"target set is not the exit set of any subsystem",
+    ),
+    (
+        small(
+            subsystems=[
+                {"name": "a", "entry": "start", "exit": [[3, 2, 0], [3, 2, 1]]},
+                {"name": "b", "entry": [[3, 2, 0]], "exit": "target"},
+            ]
+        ),
+        r"'a' and 'b' are not composable",
+    ),
+    (
+        small(subsystems=[{"name": "a", "entry": [[2, 2, 0]], "exit": "target"}]),
+        r"the initial state \(1, 1, 0\) lies in no subsystem's entry set",
+    ),
     (small(map=None), r"has no 'map' field"),
     (small(slip=None), r"has no 'slip' field"),
     (small(subsystems=None), r"has no 'subsystems' field"),
     (small(subsystems=[]), r"'subsystems' must be a non-empty list"),
     (small(subsystems=[{"name": "a", "entry": "start"}]), r"subsystem 'a' has no 'exit' field"),
     (small(subsystems=[{"entry": "start", "exit": "target"}]), r"subsystem '#0' has no 'name' field"),
-    (small(subsystems=[{"name": "a", "entry": "start", "exit": "targte"}]), r"exit set of subsystem 'a' must be a list of states or one of"),
-    (small(subsystems=[{"name": "a", "entry": [], "exit": "target"}]), r"entry set of subsystem 'a' must be a non-empty list"),
+    (
+        small(subsystems=[{"name": "a", "entry": "start", "exit": "targte"}]),
+        r"exit set of subsystem 'a' must be a list of states or one of",
+    ),
+    (
+        small(subsystems=[{"name": "a", "entry": [], "exit": "target"}]),
+        r"entry set of subsystem 'a' must be a non-empty list",
+    ),
     (small(subsystems=[{"name": "a", "entry": [[1, 1, "e"]], "exit": "target"}]), r"must be \[x, y, d\] or a cell"),
-    (small(subsystems=[{"name": "a", "entry": "start", "exit": "target", "horizn": 3}]), r"'a' has unknown fields: horizn"),
+    (
+        small(subsystems=[{"name": "a", "entry": "start", "exit": "target", "horizn": 3}]),
+        r"'a' has unknown fields: horizn",
+    ),
     (small(subsystems=["a"]), r"subsystem #0 must be a mapping"),
-    (small(subsystems=[{"name": None, "entry": "start", "exit": "target"}]), r"subsystem #0: 'name' must be a non-empty string"),
+    (
+        small(subsystems=[{"name": None, "entry": "start", "exit": "target"}]),
+        r"subsystem #0: 'name' must be a non-empty string",
+    ),
     (small(horizon=None), r"subsystem 'a' has no 'horizon'"),
     (small(horizon=0), r"'a' needs a positive integer horizon, got 0"),
-    (small(subsystems=[{"name": "a", "entry": "start", "exit": "target"}, {"name": "a", "entry": "start", "exit": "target"}]), r"'a' is used twice"),
+    (
+        small(
+            subsystems=[
+                {"name": "a", "entry": "start", "exit": "target"},
+                {"name": "a", "entry": "start", "exit": "target"},
+            ]
+        ),
+        r"'a' is used twice",
+    ),
     (small(slip={"probability": 1.5}), r"slip probability must be a number in \[0, 1\]"),
     (small(slip={"convention": "paper"}), r"the slip has no 'probability' field"),
     (small(slip={"probability": 0.1, "convention": "gaussian"}), r"unknown slip convention 'gaussian'"),
@@ -193,9 +270,24 @@ def test_layout_errors_are_one_line(data, message):
         layout_from_dict(data, source="bad.yaml")
     text = str(info.value)
     assert "\n" not in text
-    if isinstance(data, dict):
-        assert text.startswith("bad.yaml: ")
-    assert isinstance(info.value, SpecError)
+    assert text.startswith("bad.yaml: ")  # every message names its file, the non-mapping one too
+
+
+def test_layout_errors_reach_the_cli_as_spec_errors(tmp_path, capsys):
+    """The CLI turns SpecError into exit 2 and one line, so a layout error must be one (LayoutError < SpecError)."""
+    from vcrl.cli import main
+
+    assert issubclass(LayoutError, SpecError)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(small(subsystems=None)))
+    capsys.readouterr()
+    assert main(["env", "export-mdp", str(bad)]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.splitlines() == [f"vcrl: error: {bad}: the layout has no 'subsystems' field"]
+    # control: the good layout exports (rc 0) through the same path
+    good = tmp_path / "good.yaml"
+    good.write_text(yaml.safe_dump(small()))
+    assert main(["env", "export-mdp", str(good), "--json"]) == 0
 
 
 def test_composition_error_reuses_validate_message():
@@ -217,7 +309,11 @@ def test_direct_construction_is_validated():
         replace(lay, rows=(*lay.rows[:-1], "###"))
     with pytest.raises(LayoutError, match="unknown slip convention"):
         replace(lay, convention="gauss")
-    assert replace(lay, convention="uniform").convention == "uniform"
+    # a valid replacement is accepted and changes the dynamics: at slip 0.1 the chosen action happens
+    # w.p. 1 - 0.1 = 0.9 under `paper` and 1 - 0.1 + 0.1 / 3 = 0.9333... under `uniform` (redraw from all 3)
+    i = lay.states.index((1, 1, 0))
+    assert tabular_model(lay).probs[i, 2, 2] == pytest.approx(0.9, abs=1e-15)
+    assert tabular_model(replace(lay, convention="uniform")).probs[i, 2, 2] == pytest.approx(0.9 + 0.1 / 3, abs=1e-15)
 
 
 def test_file_errors(tmp_path):

@@ -12,25 +12,25 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-import dataclasses  # noqa: E402
-import io  # noqa: E402
-import json  # noqa: E402
-import zipfile  # noqa: E402
-from typing import NamedTuple  # noqa: E402
+import dataclasses
+import io
+import json
+import zipfile
+from typing import NamedTuple
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
 
-from vcrl import __version__  # noqa: E402
-from vcrl.envs import jax_env as je  # noqa: E402
-from vcrl.envs.layout import load_layout  # noqa: E402
-from vcrl.envs.tabular import tabular_model  # noqa: E402
-from vcrl.learn import io as policy_io  # noqa: E402
-from vcrl.learn.io import PolicyFileError, load_policy, read_metadata, save_policy  # noqa: E402
-from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig, _init_fn, _update_fn  # noqa: E402
-from vcrl.verify.exact import subtask_success  # noqa: E402
+from vcrl import __version__
+from vcrl.envs import jax_env as je
+from vcrl.envs.layout import load_layout
+from vcrl.envs.tabular import tabular_model
+from vcrl.learn import io as policy_io
+from vcrl.learn.io import PolicyFileError, load_policy, read_metadata, save_policy
+from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig, _init_fn, _update_fn
+from vcrl.verify import subtask_success
 
 LAYOUT = load_layout("labyrinth")
 MDP = tabular_model(LAYOUT)
@@ -62,7 +62,8 @@ def tree_equal(a, b) -> bool:
     la, ta = jax.tree_util.tree_flatten(a)
     lb, tb = jax.tree_util.tree_flatten(b)
     return ta == tb and all(
-        np.asarray(x).dtype == np.asarray(y).dtype and np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb)
+        np.asarray(x).dtype == np.asarray(y).dtype and np.array_equal(np.asarray(x), np.asarray(y))
+        for x, y in zip(la, lb)
     )
 
 
@@ -81,11 +82,52 @@ def test_ppo_learns_c0_well_above_the_uniform_policy():
     assert 0.10 < baseline < 0.13
     state = ALGO.init(params, seed=0)
     assert abs(exact_success(ALGO, state.params, "c0") - baseline) < 0.05  # the initial policy is near uniform
-    seen = []
-    state = ALGO.train(state, params, 30 * 512, callback=lambda i, n, s, m: seen.append((i, n, int(s.steps))))
+    seen, metrics = [], []
+
+    def callback(i, n, s, m):
+        seen.append((i, n, int(s.steps)))
+        metrics.append({k: float(v) for k, v in jax.device_get(m).items()})
+
+    state = ALGO.train(state, params, 30 * 512, callback=callback)
     assert seen[-1] == (30, 30, 30 * 512) and len(seen) == 30
     learned = exact_success(ALGO, state.params, "c0")
     assert learned >= 0.9 and learned >= baseline + 0.4, (baseline, learned)  # 0.994-0.997 over seeds 0-4
+    check_metrics(metrics, ALGO.config)
+    # the first rollout's values are V = 0 (zero value head) and it succeeded once (seed 0): returns vary and
+    # Var[returns - 0] = Var[returns], so explained_variance is exactly 0
+    assert metrics[0]["successes"] == 1.0 and metrics[0]["explained_variance"] == 0.0
+    assert sum(m["successes"] for m in metrics[-5:]) > 100  # 30-41 per rollout of 512 steps at the end
+    # the value function learns: measured 0.39-0.71 over the last five updates (seed 0), <= 0.09 over the first ten
+    assert np.mean([m["explained_variance"] for m in metrics[-5:]]) > 0.3
+    # the policy moves and clipping acts (clip fraction up to 0.19, approx_kl up to 0.014), less so at the end
+    assert max(m["clip_fraction"] for m in metrics) > 0.05 and max(m["approx_kl"] for m in metrics) > 1e-3
+    assert metrics[-1]["entropy"] < metrics[0]["entropy"] <= np.log(3)
+
+
+METRICS = {
+    "loss",
+    "policy_loss",
+    "value_loss",
+    "entropy",
+    "approx_kl",
+    "clip_fraction",
+    "explained_variance",
+    "episodes",
+    "successes",
+}
+
+
+def check_metrics(metrics: list[dict], c: PPOConfig):
+    """Per-update invariants of the training diagnostics that hold whatever the run."""
+    for m in metrics:
+        assert set(m) == METRICS
+        # loss is linear in its terms, so their averages over the minibatches decompose it too
+        assert m["loss"] == pytest.approx(
+            m["policy_loss"] + c.vf_coef * m["value_loss"] - c.ent_coef * m["entropy"], rel=1e-5, abs=1e-7
+        )
+        assert m["approx_kl"] >= 0.0 and 0.0 <= m["clip_fraction"] <= 1.0 and m["value_loss"] >= 0.0
+        assert np.isnan(m["explained_variance"]) or m["explained_variance"] <= 1.0
+        assert m["episodes"] == int(m["episodes"]) and 0 <= m["successes"] <= m["episodes"]
 
 
 def test_index_input_is_a_dense_layer_on_the_one_hot():
@@ -143,8 +185,15 @@ def test_whole_rollouts_and_at_least_one():
 def test_saved_and_loaded_state_continues_exactly(tmp_path, c2_runs):
     params, s0, s1, s2, _ = c2_runs
     path = tmp_path / "c2.npz"
-    save_policy(path, s1, subsystem=subsystem_meta("c2"), steps=int(s1.steps), algorithm="ppo",
-                config=dataclasses.asdict(ALGO.config), extra={"seed": 1})
+    save_policy(
+        path,
+        s1,
+        subsystem=subsystem_meta("c2"),
+        steps=int(s1.steps),
+        algorithm="ppo",
+        config=dataclasses.asdict(ALGO.config),
+        extra={"seed": 1},
+    )
     loaded, meta = load_policy(path, s0)
     assert tree_equal(loaded, s1)
     assert tree_equal(ALGO.train(loaded, params, 1024), s2)
@@ -194,7 +243,14 @@ def test_config_validation(kwargs, match):
 
 def test_config_defaults_are_the_papers():
     c = PPOConfig()
-    assert (c.gamma, c.gae_lambda, c.clip, c.ent_coef, c.vf_coef, c.learning_rate) == (0.99, 0.95, 0.2, 0.0, 0.5, 2.5e-4)
+    assert (c.gamma, c.gae_lambda, c.clip, c.ent_coef, c.vf_coef, c.learning_rate) == (
+        0.99,
+        0.95,
+        0.2,
+        0.0,
+        0.5,
+        2.5e-4,
+    )
     assert (c.minibatch_size, c.n_epochs, c.n_envs * c.n_steps, c.hidden) == (64, 10, 512, (64, 64))
     assert PPOConfig(hidden=[32, 32]).hidden == (32, 32)
 
@@ -208,17 +264,31 @@ def test_zero_value_head_leaves_the_policy_alone_until_the_first_reward():
     c4 = je.make_params(LAYOUT, "c4")
     no_exit = dataclasses.replace(c4, exit_mask=jnp.zeros_like(c4.exit_mask))
     feats = jnp.arange(MDP.n_states, dtype=jnp.int32)
-    changed = {}
+    changed, metrics = {}, {}
     for gain in (0.0, 1.0):
         algo = PPO(ENV, PPOConfig(value_head_gain=gain, n_epochs=2))
         state = algo.init(no_exit, 3)
         values = algo.network.apply(state.params, feats)[1]
         assert (np.abs(np.asarray(values)).max() == 0.0) == (gain == 0.0)
-        after = algo.train(state, no_exit, 512)
+        seen = []
+        after = algo.train(state, no_exit, 1024, callback=lambda i, n, s, m, seen=seen: seen.append(jax.device_get(m)))
+        metrics[gain] = [{k: float(v) for k, v in m.items()} for m in seen]
+        check_metrics(metrics[gain], algo.config)
         diff = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), state.params, after.params)
         changed[gain] = max(jax.tree.leaves(diff))
     assert changed[0.0] == 0.0
     assert changed[1.0] > 1e-6
+    # gain 0, no reward: V = 0 and returns = 0, so the losses are 0, the policy never moves (no KL, no
+    # clipping) and explained_variance is NaN (constant returns, SB3's convention)
+    for m in metrics[0.0]:
+        assert m["successes"] == 0.0 and m["episodes"] > 0
+        assert m["loss"] == m["policy_loss"] == m["value_loss"] == m["approx_kl"] == m["clip_fraction"] == 0.0
+        assert np.isnan(m["explained_variance"])
+        assert m["entropy"] == pytest.approx(np.log(3), abs=1e-4)  # the output layer's gain 0.01: near uniform
+    # gain 1: the random V is a target to fit and a shaping to follow, so every statistic moves
+    for m in metrics[1.0]:
+        assert m["successes"] == 0.0 and m["value_loss"] > 0.0 and m["approx_kl"] > 0.0
+        assert np.isfinite(m["explained_variance"])
     with pytest.raises(ValueError, match="value_head_gain"):
         PPOConfig(value_head_gain=-1.0)
 
@@ -290,9 +360,14 @@ def test_continuous_actions_gaussian_head_trains():
     metrics = []
     state = algo.train(state, horizon, 256, callback=lambda i, n, s, m: metrics.append(jax.device_get(m)))
     assert int(state.steps) == 256 and len(metrics) == 2
+    check_metrics([{k: float(v) for k, v in m.items()} for m in metrics], algo.config)
     for m in metrics:
-        assert all(np.isfinite(v) for v in m.values())
         assert abs(float(m["entropy"]) - 0.5 * np.log(2 * np.pi * np.e)) < 0.05  # log_std starts at 0
+        # seed 0 reaches x > 1 in neither rollout: with V = 0 (zero value head) the returns are all 0,
+        # so explained_variance is NaN and every other statistic finite
+        assert float(m["successes"]) == 0.0 and np.isnan(m["explained_variance"])
+        assert all(np.isfinite(v) for k, v in m.items() if k != "explained_variance")
+
     def mean_action_at_origin(state):
         (mean, log_std), _ = algo.network.apply(state.params, jnp.zeros((1, 1), jnp.float32))
         return float(mean[0, 0])
@@ -310,8 +385,14 @@ def test_continuous_actions_gaussian_head_trains():
 def saved(tmp_path, c2_runs):
     _, s0, s1, _, _ = c2_runs
     path = tmp_path / "policy.npz"
-    save_policy(path, s1, subsystem=subsystem_meta("c2"), steps=int(s1.steps), algorithm="ppo",
-                config=dataclasses.asdict(ALGO.config))
+    save_policy(
+        path,
+        s1,
+        subsystem=subsystem_meta("c2"),
+        steps=int(s1.steps),
+        algorithm="ppo",
+        config=dataclasses.asdict(ALGO.config),
+    )
     return path, s0, s1
 
 
@@ -327,7 +408,7 @@ def test_round_trip_and_metadata(saved):
     path, s0, s1 = saved
     loaded, meta = load_policy(path, s0)
     assert tree_equal(loaded, s1)
-    assert meta["format"] == "vcrl-policy" and meta["format_version"] == policy_io.FORMAT_VERSION
+    assert meta["format"] == "vcrl-policy" and meta["schema_version"] == policy_io.SCHEMA_VERSION
     assert meta["vcrl_version"] == __version__ and meta["algorithm"] == "ppo" and meta["steps"] == 1024
     assert meta["subsystem"] == subsystem_meta("c2") and meta["config"]["hidden"] == [64, 64]
     assert read_metadata(path) == meta
@@ -354,7 +435,7 @@ def test_truncated_file(saved):
     data = path.read_bytes()
     for cut in (10, len(data) // 2, len(data) - 1):
         path.write_bytes(data[:cut])
-        _one_line_error(path, s0)
+        assert "policy.npz" in _one_line_error(path, s0)
 
 
 def test_flipped_byte_in_a_leaf(saved):
@@ -368,20 +449,25 @@ def test_flipped_byte_in_a_leaf(saved):
     assert "corrupt" in _one_line_error(path, s0)
 
 
-def _rewrite_meta(path, **changes):
+def _rewrite_meta(path, drop=(), **changes):
     with np.load(path) as data:
         arrays = {k: data[k] for k in data.files}
     meta = json.loads(bytes(arrays["__meta__"]).decode())
     meta.update(changes)
+    for k in drop:
+        del meta[k]
     arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     np.savez(path, **arrays)
 
 
-def test_other_format_version(saved):
+def test_other_schema_version(saved):
     path, s0, _ = saved
-    _rewrite_meta(path, format_version=99, vcrl_version="9.9.9")
+    _rewrite_meta(path, schema_version=99, vcrl_version="9.9.9")
     msg = _one_line_error(path, s0)
-    assert "version 99" in msg and "9.9.9" in msg and str(policy_io.FORMAT_VERSION) in msg
+    assert "version 99" in msg and "9.9.9" in msg and f"reads version {policy_io.SCHEMA_VERSION}" in msg
+    # a version 1 file named the field format_version: refused as version 1, not as unversioned
+    _rewrite_meta(path, drop=("schema_version",), format_version=1)
+    assert "version 1 " in _one_line_error(path, s0)
 
 
 def test_not_a_vcrl_policy(saved):

@@ -17,13 +17,15 @@ import pytest
 pytest.importorskip("stable_baselines3")
 torch = pytest.importorskip("torch")
 
+from reach_oracle import subsystem_infimum  # noqa: E402
+
 from vcrl.envs.layout import load_layout  # noqa: E402
 from vcrl.envs.minigrid_env import LabyrinthEnv  # noqa: E402
 from vcrl.envs.tabular import tabular_model  # noqa: E402
 from vcrl.learn import sb3 as sb3_adapter  # noqa: E402
 from vcrl.learn.io import PolicyFileError  # noqa: E402
 from vcrl.learn.sb3 import PAPER_PPO, SB3State, SB3Trainer  # noqa: E402
-from vcrl.verify.exact import subtask_success  # noqa: E402
+from vcrl.verify import subtask_success  # noqa: E402
 
 LAYOUT = load_layout("labyrinth")
 MDP = tabular_model(LAYOUT)
@@ -118,8 +120,14 @@ def test_save_load_round_trip_and_continue(tmp_path, trainer, run):
     zip_path, meta_path = trainer.save(tmp_path / "c0", s, extra={"note": "x", "array": np.int64(3)})
     assert zip_path.name == "c0.zip" and meta_path.name == "c0.json"
     meta = json.loads(meta_path.read_text())
-    assert meta["format"] == "vcrl-sb3-policy" and meta["format_version"] == sb3_adapter.FORMAT_VERSION
-    assert (meta["algorithm"], meta["policy"], meta["subsystem"], meta["steps"], meta["seed"]) == ("PPO", "MlpPolicy", "c0", 8192, 0)
+    assert meta["format"] == "vcrl-sb3-policy" and meta["schema_version"] == sb3_adapter.SCHEMA_VERSION
+    assert (meta["algorithm"], meta["policy"], meta["subsystem"], meta["steps"], meta["seed"]) == (
+        "PPO",
+        "MlpPolicy",
+        "c0",
+        8192,
+        0,
+    )
     assert meta["config"]["n_steps"] == 64 and meta["extra"] == {"note": "x", "array": 3}
     loaded = trainer.load(zip_path, subsystem="c0")
     assert trainer.load(meta_path).steps == 8192  # either file names the pair
@@ -153,7 +161,7 @@ def test_load_errors(tmp_path, trainer, run):
     assert "does not fit" in _error(SB3Trainer(state_env).load, zip_path)  # other observation space: SB3's check
 
     meta = json.loads(good_meta)
-    meta_path.write_text(json.dumps({**meta, "format_version": 99, "vcrl_version": "9.9"}))
+    meta_path.write_text(json.dumps({**meta, "schema_version": 99, "vcrl_version": "9.9"}))
     assert "version 99" in _error(trainer.load, zip_path)
     meta_path.write_text(json.dumps({**meta, "format": "other"}))
     assert "not a vcrl SB3 policy sidecar" in _error(trainer.load, zip_path)
@@ -189,7 +197,10 @@ def test_other_algorithms_and_greedy_policies():
     s = dqn.train("c1", None, 200, seed=0)
     table = dqn.action_probs(s, onehot_observations())
     assert set(np.unique(table)) <= {0.0, 1.0} and np.all(table.sum(axis=1) == 1.0)  # the greedy action
-    assert 0.0 <= exact(table, "c1") <= 1.0
+    greedy, _ = s.model.predict(onehot_observations(), deterministic=True)  # SB3's own choice, state by state
+    assert np.array_equal(table.argmax(axis=1), greedy)
+    # the exact success of the greedy table (0.0015 here) against dynamic programming written in the tests
+    assert exact(table, "c1") == pytest.approx(subsystem_infimum(LAYOUT, table, "c1"), rel=1e-9, abs=1e-12)
     with pytest.raises(ValueError, match="unknown Stable-Baselines3 algorithm"):
         SB3Trainer(onehot_env, algorithm="NotAnAlgorithm")
     with pytest.raises(ValueError, match="n_envs"):
@@ -210,6 +221,18 @@ def test_cnn_policy_on_image_observations():
     assert obs.shape == (3, 40, 40, 3) and obs.dtype == np.uint8
     p = t.action_probs(s, obs)
     assert p.shape == (3, 3) and np.allclose(p.sum(axis=1), 1.0)
+
+    # the same probabilities from SB3's evaluate_actions on the images transposed as VecTransposeImage does
+    def sb3_probs(images_chw):
+        x = torch.as_tensor(images_chw)
+        with torch.no_grad():
+            return np.stack(
+                [s.model.policy.evaluate_actions(x, torch.full((3,), a))[1].exp().numpy() for a in range(3)], 1
+            )
+
+    np.testing.assert_allclose(p, sb3_probs(obs.transpose(0, 3, 1, 2)), rtol=1e-5, atol=1e-7)
+    # negative control: the images transposed the wrong way (x and y swapped) give other probabilities
+    assert np.abs(p - sb3_probs(obs.transpose(0, 3, 2, 1))).max() > 1e-4  # 9e-4 here
 
 
 def test_module_imports_without_torch_and_errors_clearly(monkeypatch):

@@ -17,14 +17,14 @@ import pytest
 pytest.importorskip("minigrid")
 pytest.importorskip("jax")
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-from minigrid.core.grid import Grid  # noqa: E402
-from minigrid.minigrid_env import MiniGridEnv  # noqa: E402
+import jax
+import jax.numpy as jnp
+from minigrid.core.grid import Grid
+from minigrid.minigrid_env import MiniGridEnv
 
-from vcrl.envs import jax_env as je  # noqa: E402
-from vcrl.envs.layout import LAVA, load_layout  # noqa: E402
-from vcrl.envs.pixels import (  # noqa: E402
+from vcrl.envs import jax_env as je
+from vcrl.envs.layout import LAVA, load_layout
+from vcrl.envs.pixels import (
     PAPER_PIXELS,
     PixelConfig,
     PixelLabyrinthEnv,
@@ -33,7 +33,7 @@ from vcrl.envs.pixels import (  # noqa: E402
     pixel_table,
     render_table,
 )
-from vcrl.learn.ppo import valid_conv  # noqa: E402
+from vcrl.learn.ppo import valid_conv
 
 TWO_ROOMS = "tests/data/two-rooms.yaml"
 
@@ -83,8 +83,17 @@ def test_walls_occlude_by_default():
     seen = render_table(lay, PixelConfig(tile_size=6, see_through_walls=True))
     i = lay.states.index((1, 1, 0))  # the start room's corner: the wall to the north hides what lies beyond
     assert not np.array_equal(occluded[i], seen[i])
-    black = (occluded[i].reshape(7, 6, 7, 6, 3).max(axis=(1, 3, 4)) < 110).sum()  # only grid lines (100) left
-    assert black > 0
+
+    def black_tiles(img):  # unseen tiles are near-black (max 55); seen floor is 114, walls 146
+        return int((img.reshape(7, 6, 7, 6, 3).max(axis=(1, 3, 4)) < 110).sum())
+
+    # by hand: facing east from (1, 1), the 7 x 7 view spans y = -2..4; the wall row y = 0 hides the two
+    # rows behind it, 2 x 7 = 14 tiles.  MiniGrid's own visibility mask (gen_obs) says the same.
+    env = PixelLabyrinthEnv(lay, None, pixels=PixelConfig(tile_size=6))
+    env.reset(seed=0, options={"state": (1, 1, 0)})
+    _, vis = Grid.decode(MiniGridEnv.gen_obs(env)["image"])
+    assert black_tiles(occluded[i]) == 2 * 7 == int((~vis).sum())
+    assert black_tiles(seen[i]) == 0  # control: seeing through walls leaves nothing unseen
 
 
 def test_table_lookup_follows_minigrid_dynamics_lava_included():
@@ -129,7 +138,7 @@ def test_env_with_table_returns_the_same_observations_as_live_rendering():
         r1, r2 = fast.step(a), live.step(a)
         np.testing.assert_array_equal(r1[0], r2[0])
         assert r1[1:4] == r2[1:4]
-    assert o1.flags.writeable  # a copy, not a view of the read-only table
+    assert o1.flags.writeable and not np.shares_memory(o1, table)  # a copy, not a view of the read-only table
     with pytest.raises(ValueError, match="images must be uint8"):
         PixelLabyrinthEnv(lay, "a", pixels=cfg, images=table[:-1])
 
@@ -137,7 +146,11 @@ def test_env_with_table_returns_the_same_observations_as_live_rendering():
 def test_pixel_settings_are_validated():
     assert PixelConfig().image_shape == (42, 42, 3)
     assert PAPER_PIXELS.image_shape == (140, 140, 3) and not PAPER_PIXELS.see_through_walls
-    assert PixelConfig.from_dict({"tile_size": 8}).to_dict() == {"tile_size": 8, "view_size": 7, "see_through_walls": False}
+    assert PixelConfig.from_dict({"tile_size": 8}).to_dict() == {
+        "tile_size": 8,
+        "view_size": 7,
+        "see_through_walls": False,
+    }
     for bad, msg in [
         ({"tile_size": 0}, "tile_size"),
         ({"tile_size": 2.5}, "tile_size"),
@@ -161,8 +174,9 @@ def test_valid_conv_equals_xla_convolution():
         w = jnp.asarray(rng.normal(size=(k, k, c, f)) / math.sqrt(k * k * c), jnp.float32)
 
         def ref(x, w, s=s):
-            return jax.lax.conv_general_dilated(x, w, (s, s), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                                                precision=jax.lax.Precision.HIGHEST)
+            return jax.lax.conv_general_dilated(
+                x, w, (s, s), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=jax.lax.Precision.HIGHEST
+            )
 
         def mine(x, w, s=s):
             return valid_conv(x, w, s)

@@ -9,6 +9,7 @@ import pytest
 from conftest import (
     LEFT,
     RIGHT,
+    bellman_max_reach,
     brute_max_reach,
     n_deterministic_policies,
     policy_values,
@@ -45,20 +46,39 @@ def walk(hlm, path):
     return seen
 
 
-def check_plan(hlm, p):
-    plan = max_reach(hlm, p)
-    brute = brute_max_reach(hlm, p)
+def check_plan(hlm, p, oracle=brute_max_reach, plan=None):
+    """max_reach(hlm, p) (or the given plan) against the oracle's optimal values; returns the plan."""
+    plan = max_reach(hlm, p) if plan is None else plan
+    brute = oracle(hlm, p)
     np.testing.assert_allclose(plan.values, brute, rtol=0, atol=1e-12)
     assert plan.value == pytest.approx(brute[hlm.initial], abs=1e-12)
     # The returned policy really achieves the values, from every state.
     np.testing.assert_allclose(policy_values(hlm, p, plan.policy.rows), brute, rtol=0, atol=1e-12)
-    # The path is a simple route; if the goal is reachable it ends there and its product is the value.
+    # The success of following the path: the product of its p if it ends at the goal, else 0.  It is the
+    # optimal value in every case (the oracle's, not the planner's, decides which case this is).
     visited = walk(hlm, plan.path)
-    if plan.value > 0:
+    along = math.prod(p[hlm.index[n]] for n in plan.path) if visited[-1] == hlm.goal else 0.0
+    assert along == pytest.approx(brute[hlm.initial], rel=1e-12, abs=1e-300)
+    if brute[hlm.initial] > 0:  # the goal is reachable: the path is a simple route that ends there
         assert len(set(visited)) == len(visited)
         assert visited[-1] == hlm.goal
-        assert math.prod(p[hlm.index[n]] for n in plan.path) == pytest.approx(plan.value, rel=1e-12, abs=1e-300)
     return plan
+
+
+def test_check_plan_catches_a_wrong_plan():
+    """Negative control: check_plan fails for a plan whose values are off, or whose path is not optimal."""
+    import dataclasses
+
+    h = two_room_cycle()
+    p = np.array([0.9, 0.3, 0.8, 0.7, 0.5])
+    right = check_plan(h, p)
+    wrong_values = right.values.copy()
+    wrong_values[h.initial] = 0.3  # the direct route's value, not the optimum 0.63
+    wrong_value = dataclasses.replace(right, value=0.3, values=wrong_values)
+    wrong_path = dataclasses.replace(right, path=("ga",))  # the right values, but a path worth 0.3 < 0.63
+    for wrong in (wrong_value, wrong_path):
+        with pytest.raises(AssertionError):
+            check_plan(h, p, plan=wrong)
 
 
 # ---------------------------------------------------------------- hand-written HLMs
@@ -130,7 +150,7 @@ def test_max_reach_all_zero(labyrinth):
     h = build_hlm(labyrinth)
     plan = max_reach(h, np.zeros(12))
     assert plan.value == 0.0
-    assert np.all(plan.values[np.arange(12) != h.goal] == 0)
+    assert np.all(plan.values[np.arange(12) != h.goal] == 0) and plan.values[h.goal] == 1.0
 
 
 def test_labyrinth_routes(labyrinth):
@@ -194,10 +214,10 @@ def test_max_reach_matches_brute_force_on_random_specs(seed):
     rng = np.random.default_rng(1000 + seed)
     spec = random_spec(int(rng.integers(2, 11)), seed=seed, p_back=0.3, p_dead=0.15, p_shared=0.3)
     h = build_hlm(spec)
-    if n_deterministic_policies(h) > 3000:
-        pytest.skip("too many policies for brute force")
+    # enumeration of every deterministic policy where that is cheap, Bellman iteration otherwise
+    oracle = brute_max_reach if n_deterministic_policies(h) <= 3000 else bellman_max_reach
     for _ in range(3):
-        check_plan(h, random_p(rng, h.n_subsystems))
+        check_plan(h, random_p(rng, h.n_subsystems), oracle)
 
 
 @settings(max_examples=150, deadline=None)
@@ -261,13 +281,16 @@ def test_evaluate_certain_cycle_never_reaches():
     assert vals[h.class_of("s0")] == 0.0 and vals[h.class_of("m")] == 0.0
 
 
-def test_evaluate_deterministic_equals_max_reach(labyrinth):
+def test_evaluate_deterministic_policies_against_the_oracles(labyrinth):
+    """evaluate on max_reach's policy: the oracle's linear solve of that policy, and the brute-force optimum."""
     h = build_hlm(labyrinth)
     rng = np.random.default_rng(3)
     for _ in range(10):
         p = random_p(rng, 12)
         plan = max_reach(h, p)
-        np.testing.assert_allclose(evaluate(h, p, plan.policy), plan.values, atol=1e-12)
+        got = evaluate(h, p, plan.policy)
+        np.testing.assert_allclose(got, policy_values(h, p, plan.policy.rows), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(got, brute_max_reach(h, p), rtol=0, atol=1e-12)
 
 
 def test_evaluate_labyrinth_mixed_route(labyrinth):

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import stormpy  # noqa: F401  (a required test dependency: fail, never skip, without it)
 from conftest import brute_max_reach, n_deterministic_policies, spec_dict, storm_pmax, sub
 
 from vcrl.hlm import build_hlm, max_reach
 from vcrl.hlm.generate import random_spec
 from vcrl.hlm.prism import to_prism
 from vcrl.spec import spec_from_dict
-
-stormpy = pytest.importorskip("stormpy")
 
 
 def random_p(rng, n):
@@ -24,7 +23,7 @@ def random_p(rng, n):
 
 def test_labyrinth_export(labyrinth):
     h = build_hlm(labyrinth)
-    p = np.full(12, 0.95 ** 0.25)
+    p = np.full(12, 0.95**0.25)
     text = to_prism(h, p)
     assert "mdp" in text.splitlines()
     assert 'label "goal"' in text and 'label "fail"' in text

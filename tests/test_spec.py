@@ -19,8 +19,8 @@ from vcrl.spec import (
     SpecFormatError,
     Subsystem,
     SubsystemError,
-    Task,
     TargetError,
+    Task,
     load_spec,
     spec_from_dict,
     validate,
@@ -65,14 +65,16 @@ def test_lists_become_tuples_recursively():
         target=[[9, 9]],
     )
     spec = spec_from_dict(d)
+    # a list never equals a tuple in Python ([1, 2, 0] != (1, 2, 0)), so these equalities pin the types
+    # at every depth, (1, 2) and (3,) inside the nested state included
     assert spec.task.initial_state == (1, 2, 0)
-    assert isinstance(spec.task.initial_state, tuple)
     assert spec.task.target == frozenset({(9, 9)})
+    assert spec.subsystem("a").entry == frozenset({(1, 2, 0)})
     assert spec.subsystem("a").exit == frozenset({((1, 2), (3,))})
     assert spec.subsystem("b").entry == frozenset({((1, 2), (3,))})
-    for c in spec.subsystems:
-        for s in c.entry | c.exit:
-            assert isinstance(s, tuple)
+    assert spec.subsystem("b").exit == frozenset({(9, 9)})
+    # and hashable: states are looked up in sets and dicts
+    assert {spec.task.initial_state: 1}[(1, 2, 0)] == 1
 
 
 def test_labyrinth_yaml_loads(labyrinth):
@@ -144,8 +146,11 @@ def test_load_spec_delta_override(tmp_path):
 
 def test_to_dict_round_trip(labyrinth):
     d = labyrinth.to_dict()
-    json.dumps(d)  # plain data
+    assert json.loads(json.dumps(d)) == d  # plain data: survives JSON unchanged (tuples would become lists)
     assert spec_from_dict(d) == labyrinth
+    # negative control: the equality sees a one-field change
+    d["subsystems"][4]["horizon"] = 99
+    assert spec_from_dict(d) != labyrinth
 
 
 def test_estimates_and_converged_read(tmp_path):
@@ -419,7 +424,7 @@ def test_binary_file(tmp_path):
     [
         "initial_state: [1, 2\ntarget: [",  # unterminated flow sequence
         "a: b: c",
-        "{\"initial_state\": 1,",  # truncated JSON
+        '{"initial_state": 1,',  # truncated JSON
         "- [unbalanced\n",
         "\t- x: : :\n",
     ],
@@ -509,5 +514,9 @@ def test_errors_are_single_line(tmp_path):
 def test_yaml_and_file_agree(tmp_path):
     """A spec written out with PyYAML and read back equals the bundled one."""
     p = write(tmp_path, labyrinth_dict())
+    assert p.read_text() != LABYRINTH_YAML.read_text()  # really another text (PyYAML's own layout)
     assert load_spec(p) == load_spec(LABYRINTH_YAML)
-    assert yaml.safe_load(p.read_text()) == labyrinth_dict()
+    # negative control: a different delta in an otherwise identical file is a different spec
+    d = labyrinth_dict()
+    d["delta"] = 0.1
+    assert load_spec(write(tmp_path, d, name="other.yaml")) != load_spec(LABYRINTH_YAML)

@@ -22,10 +22,23 @@ from conftest import (
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from vcrl.hlm import build_hlm
+from vcrl.hlm import HLM, build_hlm
 from vcrl.hlm.generate import random_spec
+from vcrl.properties import Reach
 from vcrl.spec import spec_from_dict
-from vcrl.synthesis import allocate, decompose, make_solver
+from vcrl.synthesis import ExactSolver, allocate, make_solver
+from vcrl.synthesis import decompose as _decompose
+
+
+def task_of(model) -> Reach:
+    """The task property the spec file states (P >= 1 - delta), passed to synthesis explicitly."""
+    spec = model.spec if isinstance(model, HLM) else model
+    return Reach.from_delta(spec.task.delta)
+
+
+def decompose(model, solver="exact", **options):
+    return _decompose(model, task_of(model), solver, **options)
+
 
 LEFT_P = 0.95 ** (1 / 4)
 RIGHT_P = 0.95 ** (1 / 5)
@@ -555,3 +568,39 @@ def test_gurobi_labyrinth(labyrinth):
     res = decompose(labyrinth, "gurobi")
     assert res.path == LEFT
     assert res.objective == pytest.approx(4 * LEFT_P, abs=1e-5)
+
+
+# ---------------------------------------------------------------- the synthesis certificate
+
+
+def test_truncated_branch_and_bound_is_not_proven():
+    """A search cut short by max_expansions returns a valid decomposition with proven False, not 'optimal'."""
+    found = None
+    for seed in range(40):
+        spec = random_spec(60, seed, p_converged=0.1, estimate_low=0.9)
+        base = build_hlm(spec)
+        from vcrl.hlm import max_reach
+
+        capped = max_reach(base, base.upper).value
+        if capped <= 0:
+            continue
+        h = build_hlm(spec.with_delta(1.0 - 0.9 * capped))
+        full = ExactSolver().solve(h, task_of(h))
+        if full.feasible and full.stats.get("expanded", 0) > 1:
+            found = (h, full)
+            break
+    assert found is not None, "no instance needs the branch and bound"
+    h, full = found
+    assert full.status == "optimal" and full.proven and full.stats["proven"]
+    cut = ExactSolver(max_expansions=1).solve(h, task_of(h))
+    assert cut.status == "feasible" and not cut.proven and cut.stats["proven"] is False
+    assert cut.to_dict()["proven"] is False
+    # still a valid decomposition: its route meets the threshold under its requirements
+    assert cut.plan_success >= task_of(h).threshold * (1 - 1e-9)
+    assert cut.objective >= full.objective - 1e-9
+
+
+def test_decompose_needs_the_task_property():
+    spec = random_spec(5, 0)
+    with pytest.raises(TypeError, match="Reach"):
+        _decompose(spec, 0.95)

@@ -1,9 +1,11 @@
-"""Theorem 1 as a property test on the discrete labyrinth, with exact verification on both sides.
+"""Theorem 1 as a property test on the discrete labyrinth, with exact values on both sides from separate code.
 
-For random subsystem policies, p_c = inf_{s in I_c} sigma_c(s) computed exactly;
-the HLM value with those parameters (Section 4.1) must lower-bound the exact
-composite success (Theorem 1, Section 4.2; proof in the appendix) under the
-HLM-optimal meta-policy and under random stationary meta-policies. Any
+For random subsystem policies, p_c = inf_{s in I_c} sigma_c(s) computed exactly
+by a DP written in the tests (`conftest.reach_within`, from the raw MDP
+tables; vcrl's own infima must agree with it to 1e-12); the HLM value with
+those parameters (Section 4.1) must lower-bound the exact composite success
+computed by vcrl.verify (Theorem 1, Section 4.2; proof in the appendix) under
+the HLM-optimal meta-policy and under random stationary meta-policies. Any
 violation (beyond 1e-12 of rounding) fails.
 
 Two specs:
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import reach_within
 
 from vcrl.hlm import MetaPolicy, build_hlm, evaluate, max_reach
 from vcrl.spec import Spec, Subsystem, validate
@@ -46,8 +49,9 @@ def widened(spec: Spec) -> Spec:
     subs = []
     for c in spec.subsystems:
         entry = frozenset((x, y, d) for x, y, _ in c.entry for d in range(4))
-        exit_ = c.exit if c.exit == target else frozenset(
-            s for x, y, d in c.exit for s in ((x, y, d), (x, y, (d + 1) % 4)))
+        exit_ = (
+            c.exit if c.exit == target else frozenset(s for x, y, d in c.exit for s in ((x, y, d), (x, y, (d + 1) % 4)))
+        )
         subs.append(Subsystem(c.name, entry, exit_, c.horizon))
     return validate(Spec(spec.task, tuple(subs)))
 
@@ -55,8 +59,10 @@ def widened(spec: Spec) -> Spec:
 def goal_logits(mdp, spec):
     """log Q_c of discounted reachability over -log(discount): about minus the steps to F_c, per action."""
     discount = 0.9
-    return {c.name: np.log(np.maximum(reach_q_values(mdp, c.exit, discount), 1e-300)) / -np.log(discount)
-            for c in spec.subsystems}
+    return {
+        c.name: np.log(np.maximum(reach_q_values(mdp, c.exit, discount), 1e-300)) / -np.log(discount)
+        for c in spec.subsystems
+    }
 
 
 def random_policies(rng, mdp, logits, n):
@@ -69,8 +75,9 @@ def random_policies(rng, mdp, logits, n):
     """
     random = rng.random(n) < 1 / 3
     beta = np.where(random, 0.0, np.exp(rng.uniform(np.log(0.3), np.log(3), n)))
-    tau = np.where(random, np.exp(rng.uniform(np.log(0.1), np.log(10), n)),
-                   np.exp(rng.uniform(np.log(0.3), np.log(3), n)))
+    tau = np.where(
+        random, np.exp(rng.uniform(np.log(0.1), np.log(10), n)), np.exp(rng.uniform(np.log(0.3), np.log(3), n))
+    )
     out = {}
     for name, g in logits.items():
         z = rng.standard_normal((n, mdp.n_states, mdp.n_actions))
@@ -95,6 +102,15 @@ def dense(hlm, policy: MetaPolicy) -> np.ndarray:
     return out
 
 
+def independent_infima(mdp, spec, policies) -> np.ndarray:
+    """p_c = inf over I_c of sigma_c per system and subsystem, shape (B, m), by `conftest.reach_within`."""
+    cols = []
+    for c in spec.subsystems:
+        values = reach_within(mdp, policies[c.name], c.exit, c.horizon)
+        cols.append(values[:, [mdp.index[s] for s in c.entry]].min(axis=1))
+    return np.clip(np.stack(cols, axis=1), 0.0, 1.0)  # rounding can leave 1 + 1e-16
+
+
 def theorem1_gaps(mdp, spec, seed, trials):
     """Exact composite minus HLM value for `trials` random systems, per meta-policy kind."""
     hlm = build_hlm(spec)
@@ -104,9 +120,10 @@ def theorem1_gaps(mdp, spec, seed, trials):
     values = {"optimal": [], "random": []}
     for start in range(0, trials, CHUNK):
         n = min(CHUNK, trials - start)
-        system = compose(mdp, spec, random_policies(rng, mdp, logits, n))
-        p = system.infima()
-        assert np.all((p >= 0) & (p <= 1))
+        policies = random_policies(rng, mdp, logits, n)
+        system = compose(mdp, spec, policies)
+        p = independent_infima(mdp, spec, policies)
+        np.testing.assert_allclose(system.infima(), p, rtol=0, atol=1e-12)
         plans = [max_reach(hlm, p[b]) for b in range(n)]
         optimal = np.stack([dense(hlm, plan.policy) for plan in plans])
         composite = system.success(optimal)
@@ -128,9 +145,11 @@ def report(capsys, name, gaps, values):
         for kind, g in gaps.items():
             v = values[kind]
             q = np.quantile(v, [0.1, 0.5, 0.9])
-            print(f"  {kind:>7} meta-policy: gap min {g.min():.3e}  median {np.median(g):.3e}  max {g.max():.3e}"
-                  f"  | composite min {v.min():.3g}, deciles 10/50/90 {q[0]:.3g} {q[1]:.3g} {q[2]:.3g},"
-                  f" max {v.max():.6f}")
+            print(
+                f"  {kind:>7} meta-policy: gap min {g.min():.3e}  median {np.median(g):.3e}  max {g.max():.3e}"
+                f"  | composite min {v.min():.3g}, deciles 10/50/90 {q[0]:.3g} {q[1]:.3g} {q[2]:.3g},"
+                f" max {v.max():.6f}"
+            )
 
 
 def test_theorem1_labyrinth(labyrinth, capsys):

@@ -5,7 +5,9 @@ Oracles:
 - optimal success: expectimax over the tree of histories (any history-dependent policy);
 - composite success: per-run exit distributions by path enumeration, composed by
   unrolling decisions to a fixed depth, which sandwiches the exact value
-  between the mass already at the target and that plus the mass still running;
+  between the mass already at the target and that plus the mass still running,
+  and composed exactly by a dense linear solve over decision states
+  (`conftest.reach_probabilities`);
 - closed forms for a hand-built chain with an HLM cycle;
 - the induced DTMC solved by scipy and model-checked by Storm.
 """
@@ -13,10 +15,11 @@ Oracles:
 from __future__ import annotations
 
 import math
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
+from conftest import reach_probabilities
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -26,7 +29,9 @@ from vcrl.spec import Spec, Subsystem, Task, validate
 from vcrl.verify import (
     compose,
     composite_success,
+    greedy_optimal_table,
     induced_dtmc,
+    optimal_q_values,
     optimal_subtask_success,
     optimal_upper_bounds,
     policy_table,
@@ -177,8 +182,11 @@ def expectimax(mdp, start, exit_set, horizon) -> float:
         if len(history) - 1 == horizon:
             return 0.0
         return max(
-            sum(mdp.probs[s, a, k] * best(history + (int(mdp.next_states[s, a, k]),))
-                for k in range(mdp.next_states.shape[2]) if mdp.probs[s, a, k] > 0)
+            sum(
+                mdp.probs[s, a, k] * best(history + (int(mdp.next_states[s, a, k]),))
+                for k in range(mdp.next_states.shape[2])
+                if mdp.probs[s, a, k] > 0
+            )
             for a in range(mdp.n_actions)
         )
 
@@ -195,12 +203,12 @@ def unrolled_composite(mdp, spec, hlm, meta, policies, depth):
     subs = {c.name: c for c in spec.subsystems}
     target = spec.task.target
 
-    @lru_cache(maxsize=None)
+    @cache
     def runs(name, d):
         c = subs[name]
         return tuple(brute_exit_distribution(mdp, policies[name], d, set(c.exit), c.horizon).items())
 
-    @lru_cache(maxsize=None)
+    @cache
     def value(d, m):
         if m == 0:
             return 0.0, 1.0
@@ -221,6 +229,45 @@ def unrolled_composite(mdp, spec, hlm, meta, policies, depth):
     if spec.task.initial_state in target:
         return 1.0, 0.0
     return value(spec.task.initial_state, depth)
+
+
+def solved_composite(mdp, spec, hlm, meta, policies) -> float:
+    """The same semantics as `unrolled_composite`, solved exactly as a Markov chain over decision states.
+
+    Nodes: the decision states reachable from the initial one, then goal and
+    fail; the row of d holds w * P(run of c from d ends at e), from path
+    enumeration, and the missing mass goes to fail. Reach probabilities by a
+    graph precomputation and a dense solve (`conftest.reach_probabilities`).
+    """
+    target = spec.task.target
+    if spec.task.initial_state in target:
+        return 1.0
+    subs = {c.name: c for c in spec.subsystems}
+    entries = set().union(*(c.entry for c in spec.subsystems))
+    nodes, rows, todo = [spec.task.initial_state], {}, [spec.task.initial_state]
+    while todo:
+        d = todo.pop()
+        row: dict = {}
+        for k, w in enumerate(meta.probs[hlm.class_of(d)]):
+            if w <= 0:
+                continue
+            c = subs[hlm.names[k]]
+            for e, p in brute_exit_distribution(mdp, policies[c.name], d, set(c.exit), c.horizon).items():
+                key = "goal" if e in target else e if e in entries else "fail"
+                row[key] = row.get(key, 0.0) + w * p
+                if key == e and e not in nodes:
+                    nodes.append(e)
+                    todo.append(e)
+        rows[d] = row
+    n = len(nodes)
+    pos = {s: i for i, s in enumerate(nodes)} | {"goal": n, "fail": n + 1}
+    chain = np.zeros((n + 2, n + 2))
+    chain[n, n] = chain[n + 1, n + 1] = 1.0
+    for d, row in rows.items():
+        for key, v in row.items():
+            chain[pos[d], pos[key]] += v
+        chain[pos[d], n + 1] += 1.0 - sum(row.values())
+    return float(reach_probabilities(chain, n)[0])
 
 
 def random_system(seed: int, deficit: bool = True):
@@ -267,6 +314,33 @@ def test_optimal_success_equals_history_expectimax(seed, horizon):
     for _ in range(5):  # no policy beats it
         sigma = subtask_success(mdp, random_policy(rng, mdp), states, exit_set, horizon)
         assert np.all(sigma.values <= best.values + 1e-12)
+    if horizon == 0:
+        with pytest.raises(ValueError, match="horizon"):
+            optimal_q_values(mdp, exit_set, horizon)
+        return
+    # Q_T(s, a): one step, then the best any policy does with T - 1 steps left
+    q = optimal_q_values(mdp, exit_set, horizon)
+    want = np.array(
+        [
+            [
+                sum(
+                    mdp.probs[s, a, k] * expectimax(mdp, int(mdp.next_states[s, a, k]), exit_set, horizon - 1)
+                    for k in range(mdp.next_states.shape[2])
+                    if mdp.probs[s, a, k] > 0
+                )
+                for a in range(mdp.n_actions)
+            ]
+            for s in states
+        ]
+    )
+    np.testing.assert_allclose(q, want, rtol=0, atol=1e-12)
+    free = [s for s in states if s not in exit_set and not mdp.absorbing[s]]
+    np.testing.assert_allclose(q[free].max(axis=1), best.values[free], rtol=0, atol=1e-12)
+    # the greedy table: deterministic, and every chosen action is optimal with T steps to go
+    table = greedy_optimal_table(mdp, exit_set, horizon)
+    assert set(np.unique(table)) <= {0.0, 1.0} and np.all(table.sum(axis=1) == 1.0)
+    chosen = table.argmax(axis=1)
+    assert np.all(q[np.arange(len(q)), chosen] >= q.max(axis=1) - 1e-12)
 
 
 def test_subtask_conventions():
@@ -324,7 +398,11 @@ def test_subsystem_helpers_and_caps():
     assert set(caps) == set(spec.names)
     for c in spec.subsystems:
         assert subsystem_success(mdp, c, pi).infimum <= caps[c.name] + 1e-12
-    spec.with_estimates(upper_bounds=caps)  # usable as hard caps
+        assert caps[c.name] == pytest.approx(
+            min(expectimax(mdp, s, set(c.exit), c.horizon) for s in c.entry), abs=1e-12
+        )
+    capped = spec.with_estimates(upper_bounds=caps)  # usable as hard caps
+    assert [c.upper for c in capped.subsystems] == [caps[c.name] for c in spec.subsystems]
 
 
 def test_softmax_and_goal_directed_policies():
@@ -337,8 +415,10 @@ def test_softmax_and_goal_directed_policies():
     q = reach_q_values(mdp, {5})
     greedy = softmax_policies(q, 1e-4)
     states = [s for s in range(6) if not mdp.absorbing[s]]
-    assert np.all(subtask_success(mdp, greedy, states, {5}, 12).values
-                  >= subtask_success(mdp, np.full((6, 3), 1 / 3), states, {5}, 12).values - 1e-9)
+    assert np.all(
+        subtask_success(mdp, greedy, states, {5}, 12).values
+        >= subtask_success(mdp, np.full((6, 3), 1 / 3), states, {5}, 12).values - 1e-9
+    )
 
 
 # ---------------------------------------------------------------- composition
@@ -353,11 +433,16 @@ def cycle_system(p, q, r, alpha):
     nxt = np.array([[[1, 3], [2, 3]], [[0, 3], [1, 1]], [[2, 2], [2, 2]], [[3, 3], [3, 3]]])
     probs = np.array([[[p, 1 - p], [r, 1 - r]], [[q, 1 - q], [1, 0]], [[1, 0], [1, 0]], [[1, 0], [1, 0]]])
     mdp = TabularMDP((0, 1, 2, 3), ("go", "goal"), nxt, probs, np.array([False, False, False, True]))
-    spec = validate(Spec(Task(0, frozenset({2})), (
-        Subsystem("cAB", frozenset({0}), frozenset({1}), 1),
-        Subsystem("cBA", frozenset({1}), frozenset({0}), 1),
-        Subsystem("cAG", frozenset({0}), frozenset({2}), 1),
-    )))
+    spec = validate(
+        Spec(
+            Task(0, frozenset({2})),
+            (
+                Subsystem("cAB", frozenset({0}), frozenset({1}), 1),
+                Subsystem("cBA", frozenset({1}), frozenset({0}), 1),
+                Subsystem("cAG", frozenset({0}), frozenset({2}), 1),
+            ),
+        )
+    )
     hlm = build_hlm(spec)
     choice = np.zeros((hlm.n_states, 3))
     a, b = hlm.class_of(0), hlm.class_of(1)
@@ -368,8 +453,10 @@ def cycle_system(p, q, r, alpha):
     return mdp, spec, hlm, MetaPolicy(choice), policies
 
 
-@pytest.mark.parametrize("p,q,r,alpha", [(0.9, 0.8, 0.7, 0.3), (1.0, 1.0, 0.5, 0.01), (0.5, 0.2, 1.0, 1.0),
-                                         (1.0, 1.0, 1.0, 0.0), (0.3, 0.9, 0.0, 0.5)])
+@pytest.mark.parametrize(
+    "p,q,r,alpha",
+    [(0.9, 0.8, 0.7, 0.3), (1.0, 1.0, 0.5, 0.01), (0.5, 0.2, 1.0, 1.0), (1.0, 1.0, 1.0, 0.0), (0.3, 0.9, 0.0, 0.5)],
+)
 def test_cycle_closed_form(p, q, r, alpha):
     mdp, spec, hlm, meta, policies = cycle_system(p, q, r, alpha)
     want = alpha * r / (1 - (1 - alpha) * p * q) if alpha > 0 else 0.0
@@ -394,7 +481,8 @@ def test_composite_sandwiched_by_unrolled_paths(seed):
     assert done - 1e-12 <= exact <= done + alive + 1e-12
     if alive < 1e-12:
         assert exact == pytest.approx(done, abs=1e-12)
-    assert 0.0 <= exact <= 1.0
+    # the exact value, not just a bracket: the decision-state chain solved independently
+    assert exact == pytest.approx(solved_composite(mdp, spec, hlm, meta, policies), abs=1e-12)
 
 
 @settings(max_examples=80, deadline=None)
@@ -423,11 +511,17 @@ def test_composite_batch_matches_single_systems():
         single = {n: pi[b] for n, pi in batch.items()}
         assert got[b] == pytest.approx(composite_success(mdp, spec, MetaPolicy(metas[b]), single), abs=1e-13)
         for c in spec.subsystems:
-            np.testing.assert_allclose(system.sigma(c.name)[b], subsystem_success(mdp, c, single[c.name]).values,
-                                       atol=1e-13)
+            np.testing.assert_allclose(
+                system.sigma(c.name)[b], subsystem_success(mdp, c, single[c.name]).values, atol=1e-13
+            )
     shared = system.success(MetaPolicy(metas[0]))
     assert shared[0] == pytest.approx(got[0])
-    assert system.infima().shape == (4, hlm.n_subsystems)
+    infima = system.infima()
+    assert infima.shape == (4, hlm.n_subsystems)
+    for b in range(4):
+        for k, c in enumerate(spec.subsystems):
+            want = min(brute_success(mdp, batch[c.name][b], s, set(c.exit), c.horizon) for s in c.entry)
+            assert infima[b, k] == pytest.approx(want, abs=1e-12)
 
 
 def test_composite_validation():
@@ -454,10 +548,15 @@ def test_composite_validation():
 def test_exit_set_on_lava_never_succeeds():
     """A subsystem whose whole exit set is lava fails (lava wins), and so does every route through it."""
     mdp, _, _, _, policies = cycle_system(0.9, 0.8, 0.7, 0.3)
-    spec = validate(Spec(Task(0, frozenset({2})), (
-        Subsystem("cAL", frozenset({0}), frozenset({3}), 2),
-        Subsystem("cAG", frozenset({0}), frozenset({2}), 1),
-    )))
+    spec = validate(
+        Spec(
+            Task(0, frozenset({2})),
+            (
+                Subsystem("cAL", frozenset({0}), frozenset({3}), 2),
+                Subsystem("cAG", frozenset({0}), frozenset({2}), 1),
+            ),
+        )
+    )
     hlm = build_hlm(spec)
     pols = {"cAL": policies["cAB"], "cAG": policies["cAG"]}
     system = compose(mdp, spec, pols)
@@ -471,9 +570,7 @@ def test_exit_set_on_lava_never_succeeds():
 
 def test_initial_state_in_target():
     mdp, _, _, _, policies = cycle_system(0.9, 0.8, 0.7, 0.3)
-    spec = validate(Spec(Task(2, frozenset({2})), (
-        Subsystem("cAG", frozenset({0, 2}), frozenset({2}), 1),
-    )))
+    spec = validate(Spec(Task(2, frozenset({2})), (Subsystem("cAG", frozenset({0, 2}), frozenset({2}), 1),)))
     hlm = build_hlm(spec)
     only = {"cAG": policies["cAG"]}
     assert composite_success(mdp, spec, MetaPolicy(np.zeros((hlm.n_states, 1))), only) == 1.0
@@ -487,10 +584,18 @@ def test_initial_state_in_target():
 @settings(max_examples=300, deadline=None)
 @given(SEEDS)
 def test_theorem1_random_small_systems(seed):
-    """composite >= HLM value with p_c = inf_s sigma_c(s), for the HLM-optimal and a random meta-policy."""
+    """composite >= HLM value with p_c = inf_s sigma_c(s), for the HLM-optimal and a random meta-policy.
+
+    The two sides share no DP: p_c comes from path enumeration, the composite
+    from vcrl's exit distributions and decision-state solve.
+    """
     rng, mdp, spec, hlm, policies, _ = random_system(seed, deficit=False)
     system = compose(mdp, spec, policies)
-    p = system.infima()[0]
+    p = np.array(
+        [min(brute_success(mdp, policies[c.name], s, set(c.exit), c.horizon) for s in c.entry) for c in spec.subsystems]
+    )
+    p = np.minimum(p, 1.0)  # a sum of path probabilities can round to 1 + 1e-16
+    np.testing.assert_allclose(system.infima()[0], p, rtol=0, atol=1e-12)
     plan = max_reach(hlm, p)
     assert system.success(plan.policy)[0] >= plan.value - 1e-12
     meta = random_meta(rng, hlm)
@@ -503,7 +608,8 @@ def test_theorem1_random_small_systems(seed):
 @settings(max_examples=40, deadline=None)
 @given(SEEDS)
 def test_storm_agrees_on_small_systems(seed):
-    pytest.importorskip("stormpy")
+    import stormpy  # noqa: F401  (a required test dependency: fail, never skip, without it)
+
     from vcrl.verify.storm import storm_reach_probability
 
     rng, mdp, spec, hlm, policies, meta = random_system(seed)
@@ -512,7 +618,8 @@ def test_storm_agrees_on_small_systems(seed):
 
 
 def test_storm_agrees_on_cycle():
-    pytest.importorskip("stormpy")
+    import stormpy  # noqa: F401  (a required test dependency: fail, never skip, without it)
+
     from vcrl.verify.storm import storm_reach_probability
 
     mdp, spec, hlm, meta, policies = cycle_system(0.95, 0.99, 0.6, 0.05)

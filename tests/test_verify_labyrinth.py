@@ -1,19 +1,25 @@
-"""Exact verification on the built-in labyrinth: optimal caps, speed, Storm, and MiniGrid rollouts."""
+"""Exact verification on the built-in labyrinth: optimal caps, Storm, an independent DP, and MiniGrid rollouts.
+
+(Verification times are measured by benchmarks/bench_verify.py, not asserted here.)
+"""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
+from conftest import reach_within, storm_bounded_pmax
 
 from vcrl.hlm import MetaPolicy, build_hlm, max_reach
 from vcrl.verify import (
     compose,
     composite_success,
+    greedy_optimal_table,
     induced_dtmc,
+    optimal_q_values,
     optimal_subsystem_success,
     optimal_upper_bounds,
+    simulate_composite,
+    simulate_subtask,
     subsystem_success,
     verify_composite,
 )
@@ -46,13 +52,21 @@ def random_meta(rng, hlm) -> MetaPolicy:
     return MetaPolicy(probs)
 
 
-def test_optimal_success_matches_independent_value_iteration(labyrinth):
-    """Independent value iteration (slip 0.1, paper convention, T = 100) measured these caps."""
+def test_optimal_success_matches_storm(labyrinth):
+    """sigma*_c at every state equals Storm's Pmax=? [F<=T_c "exit_c"] on the PRISM export of the tabular model."""
     _, mdp, spec = labyrinth
-    measured = {"c0": 0.9973, "c4": 0.9877, "c5": 0.9939}
+    storm = storm_bounded_pmax(mdp, {c.name: (c.exit, c.horizon) for c in spec.subsystems})
     caps = optimal_upper_bounds(mdp, spec)
     for c in spec.subsystems:
-        assert caps[c.name] == pytest.approx(measured.get(c.name, 1.0), abs=5e-5), c.name
+        np.testing.assert_allclose(
+            optimal_subsystem_success(mdp, c).state_values, storm[c.name], rtol=0, atol=1e-9, err_msg=c.name
+        )
+        assert caps[c.name] == pytest.approx(min(storm[c.name][mdp.index[s]] for s in c.entry), abs=1e-9), c.name
+    # cross-check of the numbers quoted elsewhere (Storm on this model, slip 0.1, paper convention, T = 100):
+    # c0 0.99732, c4 0.98769, c5 0.99395, every other subsystem 1 to 1e-6
+    quoted = {"c0": 0.9973, "c4": 0.9877, "c5": 0.9939}
+    for c in spec.subsystems:
+        assert caps[c.name] == pytest.approx(quoted.get(c.name, 1.0), abs=5e-5), c.name
     # the optimum dominates every policy, here near-greedy ones for the (different) discounted objective
     pols = goal_policies(mdp, spec, beta=30.0)
     for c in spec.subsystems:
@@ -62,17 +76,49 @@ def test_optimal_success_matches_independent_value_iteration(labyrinth):
         assert 0.9 < sigma.infimum <= best.infimum
 
 
-def test_one_subsystem_under_50_ms(labyrinth):
+def test_greedy_optimal_table(labyrinth):
+    """The `optimal` trainer's table: greedy in Q_T, ties (within 1e-12) broken by discounted reachability.
+
+    A stationary policy cannot always match sigma*, which may depend on the
+    steps left; it never beats it, and a tie-broken table does not dither.
+    """
     _, mdp, spec = labyrinth
+    storm = storm_bounded_pmax(mdp, {c.name: (c.exit, c.horizon - 1) for c in spec.subsystems})
+    for c in spec.subsystems:
+        q = optimal_q_values(mdp, c.exit, c.horizon)
+        # Q_T(s, a) = sum_k P(s, a, k) sigma*_{T-1}(next), with sigma*_{T-1} from Storm
+        np.testing.assert_allclose(q, (mdp.probs * storm[c.name][mdp.next_states]).sum(axis=2), rtol=0, atol=1e-9)
+        table = greedy_optimal_table(mdp, c.exit, c.horizon)
+        assert np.array_equal(table, np.eye(3)[table.argmax(axis=1)])
+        chosen = table.argmax(axis=1)
+        tied = q >= q.max(axis=1, keepdims=True) - 1e-12
+        assert np.all(tied[np.arange(mdp.n_states), chosen])
+        fast = reach_q_values(mdp, c.exit, discount=0.99, iterations=4 * c.horizon)
+        assert np.all(fast[np.arange(mdp.n_states), chosen] == np.where(tied, fast, -np.inf).max(axis=1))
+        sigma = subsystem_success(mdp, c, table).infimum
+        best = optimal_subsystem_success(mdp, c).infimum
+        assert sigma <= best + 1e-12
+        assert sigma >= best - 0.02, c.name  # c4: 0.9755 against 0.9877, the others equal to 1e-4
+
+
+def test_subsystem_success_matches_independent_dp(labyrinth):
+    """sigma_c at every state, cold and warm successor cache alike, equals a sparse DP on the raw (S, A, K) tables.
+
+    (Its speed, the median time of this call with a warm cache, is reported by benchmarks/bench_verify.py.)
+    """
+    from vcrl.envs.tabular import tabular_model
+
+    layout, mdp, spec = labyrinth
     pi = np.random.default_rng(0).dirichlet(np.ones(3), size=mdp.n_states)
-    c = spec.subsystem("c4")
-    subsystem_success(mdp, c, pi)  # warm the successor cache
-    times = []
-    for _ in range(7):
-        t = time.perf_counter()
-        subsystem_success(mdp, c, pi)
-        times.append(time.perf_counter() - t)
-    assert np.median(times) < 0.050, f"median {np.median(times) * 1e3:.1f} ms"
+    cold = tabular_model(layout)  # a fresh MDP: nothing cached for it yet
+    for c in spec.subsystems:
+        first = subsystem_success(cold, c, pi)
+        again = subsystem_success(cold, c, pi)
+        np.testing.assert_array_equal(again.state_values, first.state_values)
+        np.testing.assert_array_equal(subsystem_success(mdp, c, pi).state_values, first.state_values)
+        np.testing.assert_allclose(
+            first.state_values, reach_within(mdp, pi, c.exit, c.horizon)[0], rtol=0, atol=1e-12, err_msg=c.name
+        )
 
 
 def test_composite_details(labyrinth):
@@ -90,7 +136,8 @@ def test_composite_details(labyrinth):
 
 @pytest.mark.parametrize("meta_kind", ["plan", "random"])
 def test_storm_agrees_on_labyrinth(labyrinth, meta_kind):
-    pytest.importorskip("stormpy")
+    import stormpy  # noqa: F401  (a required test dependency: fail, never skip, without it)
+
     from vcrl.verify.storm import storm_reach_probability
 
     _, mdp, spec = labyrinth
@@ -105,6 +152,106 @@ def test_storm_agrees_on_labyrinth(labyrinth, meta_kind):
     assert dtmc.reach_probability()[dtmc.initial] == pytest.approx(exact, abs=1e-12)
     assert storm_reach_probability(dtmc) == pytest.approx(exact, abs=1e-9)
     assert 0.3 < exact < 0.95
+
+
+# ---------------------------------------------------------------- Monte Carlo on the tabular model
+
+
+def reference_subtask_rollouts(mdp, table, starts, exit_states, horizon, per, rng):
+    """The rollout loop of the ICRL backend before `simulate_subtask` existed, kept verbatim as the reference.
+
+    Runs are reproducible only if `simulate_subtask` draws the same uniforms in
+    the same order: per start state, per step, the active runs' actions, then
+    their outcomes, each by inverse CDF.
+    """
+    exit_mask = np.zeros(mdp.n_states, bool)
+    exit_mask[mdp.indices(exit_states)] = True
+    exit_mask &= ~mdp.absorbing
+    succ = np.zeros(len(starts), np.int64)
+    steps = 0
+    for i, row in enumerate(starts):
+        s = np.full(per, mdp.index[tuple(int(v) for v in row)])
+        alive = ~exit_mask[s] & ~mdp.absorbing[s]
+        won = exit_mask[s].copy()
+        for _ in range(horizon):
+            idx = np.flatnonzero(alive)
+            if len(idx) == 0:
+                break
+            a = (rng.random(len(idx))[:, None] >= np.cumsum(table[s[idx]], axis=1)).sum(1).clip(0, mdp.n_actions - 1)
+            o = (
+                (rng.random(len(idx))[:, None] >= np.cumsum(mdp.probs[s[idx], a], axis=1))
+                .sum(1)
+                .clip(0, mdp.probs.shape[2] - 1)
+            )
+            s[idx] = mdp.next_states[s[idx], a, o]
+            steps += len(idx)
+            hit = exit_mask[s[idx]]
+            won[idx[hit]] = True
+            alive[idx[hit | mdp.absorbing[s[idx]]]] = False
+        succ[i] = int(won.sum())
+    return succ, steps
+
+
+def start_rows(mdp, c):
+    """c's entry states, the other headings of its entry cell, one exit state and one lava state, as int rows."""
+    x, y, _ = min(c.entry)
+    lava = mdp.states[int(np.flatnonzero(mdp.absorbing)[0])]
+    states = [(x, y, d) for d in range(4)] + [min(c.exit), lava]
+    return np.array(states, dtype=np.int32)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2024])
+def test_simulate_subtask_reproduces_the_reference_stream(labyrinth, seed):
+    _, mdp, spec = labyrinth
+    tables = np.random.default_rng(seed).dirichlet(np.ones(3), size=(2, mdp.n_states))
+    tables = [tables[0], tables[1].astype(np.float32), goal_policies(mdp, spec, beta=2.0)["c4"]]
+    for name, table in zip(("c0", "c4", "c9"), tables, strict=True):
+        c = spec.subsystem(name)
+        starts = start_rows(mdp, c)
+        want = reference_subtask_rollouts(mdp, table, starts, c.exit, c.horizon, 64, np.random.default_rng(seed))
+        got = simulate_subtask(mdp, table, starts, c.exit, c.horizon, 64, np.random.default_rng(seed))
+        assert got[0].dtype == np.int64
+        np.testing.assert_array_equal(got[0], want[0])
+        assert got[1] == want[1]
+        # tuple states give the same runs as their int rows
+        again = simulate_subtask(
+            mdp, table, [tuple(map(int, r)) for r in starts], c.exit, c.horizon, 64, np.random.default_rng(seed)
+        )
+        np.testing.assert_array_equal(again[0], got[0])
+
+
+def test_simulate_subtask_agrees_with_sigma(labyrinth):
+    """Per start state, the success frequency of 3000 runs lies within 4.5 standard errors of sigma_c(s)."""
+    _, mdp, spec = labyrinth
+    c = spec.subsystem("c4")
+    pi = goal_policies(mdp, spec, beta=0.4)["c4"]
+    starts = start_rows(mdp, c)
+    n = 3000
+    succ, steps = simulate_subtask(mdp, pi, starts, c.exit, c.horizon, n, np.random.default_rng(5))
+    sigma = subsystem_success(mdp, c, pi).state_values[[mdp.index[tuple(map(int, r))] for r in starts]]
+    assert sigma[-2] == 1.0 and sigma[-1] == 0.0 and 0.2 < sigma[0] < 0.98
+    assert succ[-2] == n and succ[-1] == 0  # an exit start succeeds at once, a lava start fails at once
+    se = np.sqrt(sigma * (1 - sigma) / n)
+    assert np.all(np.abs(succ / n - sigma) <= 4.5 * se + 1e-12), (succ / n, sigma)
+    assert 0 < steps <= (len(starts) - 2) * n * c.horizon
+
+
+@pytest.mark.parametrize("meta_kind", ["plan", "random"])
+def test_simulate_composite_agrees_with_exact(labyrinth, meta_kind):
+    _, mdp, spec = labyrinth
+    hlm = build_hlm(spec)
+    pols = goal_policies(mdp, spec, beta=0.5)
+    if meta_kind == "plan":
+        meta = max_reach(hlm, compose(mdp, spec, pols).infima()[0]).policy
+    else:  # every subsystem used, the c6/c7 cycle included
+        meta = random_meta(np.random.default_rng(2), hlm)
+    exact = composite_success(mdp, spec, meta, pols)
+    n = 4000
+    wins, steps = simulate_composite(mdp, hlm, meta, pols, n, np.random.default_rng(9))
+    se = np.sqrt(exact * (1 - exact) / n)
+    assert 0.3 < exact < 0.95
+    assert abs(wins / n - exact) <= 4 * se, f"MC {wins / n:.4f} vs exact {exact:.4f} (se {se:.4f})"
+    assert steps > 0
 
 
 # ---------------------------------------------------------------- Monte Carlo on MiniGrid

@@ -1,3 +1,3 @@
 """vcrl: verifiable compositional reinforcement learning (Neary et al.)."""
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

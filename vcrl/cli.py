@@ -7,8 +7,6 @@ With `--json`, stdout carries only the JSON object; everything else goes to stde
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 from pathlib import Path
 
@@ -37,27 +35,10 @@ def write_atomic(path: str | Path, text: str) -> None:
         raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
-def _json_default(x):
-    if hasattr(x, "item"):
-        return x.item()
-    if isinstance(x, tuple | set | frozenset):
-        return list(x)
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
-
-
-def _clean(x):
-    """Replace non-finite floats (not valid JSON) by None."""
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_clean(v) for v in x]
-    return x
-
-
 def print_json(obj, indent: int | None = 2) -> None:
-    sys.stdout.write(json.dumps(_clean(obj), default=_json_default, indent=indent) + "\n")
+    from vcrl import jsonio
+
+    sys.stdout.write(jsonio.dumps(obj, indent=indent) + "\n")
 
 
 # ---------------------------------------------------------------- plan
@@ -69,6 +50,7 @@ def cmd_plan(args) -> int:
 
     from vcrl.hlm import build_hlm
     from vcrl.hlm.prism import to_prism
+    from vcrl.properties import Reach
     from vcrl.spec import load_spec
     from vcrl.synthesis import decompose
     from vcrl.synthesis.gurobi import available as gurobi_available
@@ -79,7 +61,7 @@ def cmd_plan(args) -> int:
         raise UsageError("the gurobi solver needs gurobipy, which is not installed (pip install 'vcrl[gurobi]')")
     spec = load_spec(args.spec, delta=args.delta)
     hlm = build_hlm(spec)
-    result = decompose(hlm, solver=args.solver)
+    result = decompose(hlm, Reach.from_delta(spec.task.delta), solver=args.solver)
     if args.prism:
         p = result.requirements if result.feasible else {c.name: c.estimate for c in spec.subsystems}
         write_atomic(args.prism, to_prism(hlm, p))
@@ -94,11 +76,11 @@ def cmd_plan(args) -> int:
 
     console = Console()
     table = Table(title=f"Subtask requirements ({result.solver} solver, delta = {spec.task.delta:g})")
-    for col, just in (("subsystem", "left"), ("estimate", "right"), ("requirement", "right"), ("gap", "right"), ("", "left")):
-        table.add_column(col, justify=just)
+    for col in ("subsystem", "estimate", "requirement", "gap", ""):
+        table.add_column(col, justify="right" if col in ("estimate", "requirement", "gap") else "left")
     on_path = set(result.path)
     for c in spec.subsystems:
-        req = result.requirements[c.name] if result.feasible else None
+        req = result.requirements[c.name] if result.requirements is not None else None
         flags = ("on route " if c.name in on_path else "") + ("converged" if c.converged else "")
         table.add_row(
             c.name,
@@ -110,10 +92,14 @@ def cmd_plan(args) -> int:
     console.print(table)
     console.print(f"route: {' -> '.join(result.path) if result.path else '(none)'}")
     if result.feasible:
-        console.print(f"objective: {result.objective:.6f}   route success under requirements: {result.plan_success:.6f}")
+        console.print(
+            f"objective: {result.objective:.6f}   route success under requirements: {result.plan_success:.6f}"
+        )
     else:
         console.print(f"[bold red]infeasible[/]: {result.reason}")
-    console.print(f"predicted success (estimates): {result.predicted_success:.6f}   required: {result.required_success:.6f}")
+    console.print(
+        f"predicted success (estimates): {result.predicted_success:.6f}   required: {result.required_success:.6f}"
+    )
     return 0
 
 
@@ -146,11 +132,13 @@ def _progress_printer(console):
 def _print_summary(console, out: dict, rundir) -> None:
     from rich.table import Table
 
-    table = Table(title=f"ICRL: {out['status']} after {out['iterations']} iterations, {out['total_steps']:,} training steps")
+    table = Table(
+        title=f"ICRL: {out['status']} after {out['iterations']} iterations, {out['total_steps']:,} training steps"
+    )
     for col in ("subsystem", "requirement", "certified", "estimate", "optimal", "ratio", "steps", "capped"):
         table.add_column(col, justify="left" if col == "subsystem" else "right")
     route = set(out["path"])
-    fmt = lambda x: "-" if x is None else f"{x:.4f}"  # noqa: E731
+    fmt = lambda x: "-" if x is None else f"{x:.4f}"
     for name, s in out["subsystems"].items():
         table.add_row(
             ("* " if name in route else "  ") + name,
@@ -184,8 +172,11 @@ def cmd_run(args) -> int:
     if args.resume:
         if args.layout is not None:
             raise UsageError("give either a layout or --resume DIR, not both")
-        fixed = [f"--{k.replace('_', '-')}" for k in ("seed", "out", "delta", "config", "trainer", "observation", "tile_size")
-                 if getattr(args, k) is not None]
+        fixed = [
+            f"--{k.replace('_', '-')}"
+            for k in ("seed", "out", "delta", "config", "trainer", "observation", "tile_size")
+            if getattr(args, k) is not None
+        ]
         if fixed:  # a resumed run keeps its recorded configuration, or it would not end as the original
             raise UsageError(f"--resume continues the run as recorded in its config.yaml; drop {', '.join(fixed)}")
         summary, rundir = experiment.resume(Path(args.resume), _progress_printer(console))
@@ -198,7 +189,9 @@ def cmd_run(args) -> int:
         from vcrl.rundir import RunDir
 
         RunDir.check_new(out)  # before the first progress line: bad input gets exactly one line on stderr
-        console.print(f"vcrl run: {config['layout']['name']}, seed {config['loop']['seed']}, trainer {config['trainer']}, output {out}")
+        console.print(
+            f"vcrl run: {config['layout']['name']}, seed {config['loop']['seed']}, trainer {config['trainer']}, output {out}"
+        )
         summary, rundir = experiment.run(config, out, _progress_printer(console))
     if not args.no_report:
         from vcrl.report import write_report
@@ -234,9 +227,17 @@ def cmd_verify(args) -> int:
     table = Table(title=f"verification of {args.dir}")
     for col in ("subsystem", "steps", "exact inf σ", "recorded", "rollout mean", "CP lower bound", "rollouts"):
         table.add_column(col, justify="left" if col == "subsystem" else "right")
-    f = lambda x: "-" if x is None else f"{x:.4f}"  # noqa: E731
+    f = lambda x: "-" if x is None else f"{x:.4f}"
     for n, s in out["subsystems"].items():
-        table.add_row(n, f"{s['steps']:,}", f(s["exact"]), f(s["recorded_exact"]), f(s["estimate"]), f(s["lower_bound"]), str(s["rollouts"]))
+        table.add_row(
+            n,
+            f"{s['steps']:,}",
+            f(s["exact"]),
+            f(s["recorded_exact"]),
+            f(s["estimate"]),
+            f(s["lower_bound"]),
+            str(s["rollouts"]),
+        )
     con = Console()
     con.print(table)
     con.print(
@@ -256,7 +257,9 @@ def cmd_baseline(args) -> int:
     def on_event(ev):
         console.print(f"monolithic PPO: {ev['steps']:>11,} steps, exact task success {ev['success']:.4f}")
 
-    out = experiment.monolithic(args.layout, experiment.load_config(args.config), args.seed, args.max_steps, args.delta, on_event)
+    out = experiment.monolithic(
+        args.layout, experiment.load_config(args.config), args.seed, args.max_steps, args.delta, on_event
+    )
     if args.json:
         print_json(out)
     else:
@@ -303,8 +306,17 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--delta", type=float, help="allowed failure probability (default: the layout's)")
     run.add_argument("--config", help="YAML file with trainer, ppo and loop parameters")
     run.add_argument("--trainer", choices=["ppo", "optimal"], help="ppo (default) or the value-iteration oracle")
-    run.add_argument("--observation", choices=["index", "xyd", "pixels"], help="network input (pixels: egocentric images, Nature CNN)")
-    run.add_argument("--tile-size", type=int, metavar="N", help="pixels per cell of the egocentric view (implies --observation pixels)")
+    run.add_argument(
+        "--observation",
+        choices=["index", "xyd", "pixels"],
+        help="network input (pixels: egocentric images, Nature CNN)",
+    )
+    run.add_argument(
+        "--tile-size",
+        type=int,
+        metavar="N",
+        help="pixels per cell of the egocentric view (implies --observation pixels)",
+    )
     run.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last complete iteration")
     run.add_argument("--json", action="store_true", help="print summary.json on stdout")
     run.add_argument("--no-report", action="store_true", help="do not write report.html")

@@ -12,13 +12,14 @@ import time
 from dataclasses import asdict
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 import yaml
 
-from vcrl import yamlio
-from vcrl import __version__
-from vcrl.icrl import ICRL, ICRLConfig, LoopState, summary
-from vcrl.rundir import RunDir, RunDirError
+from vcrl import __version__, yamlio
+from vcrl.fields import check_keys, from_mapping
+from vcrl.icrl import ICRL, Capability, ICRLConfig, LoopState, summary
+from vcrl.rundir import RunDir, RunDirError, stamp
 
 
 class ConfigError(ValueError):
@@ -57,9 +58,10 @@ def load_config(path: str | Path | None) -> dict:
         return {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: the config must be a mapping with sections {', '.join(sorted(CONFIG_SECTIONS))}")
-    unknown = set(data) - CONFIG_SECTIONS
-    if unknown:
-        raise ConfigError(f"{path}: unknown config sections: {', '.join(sorted(map(str, unknown)))}")
+    try:
+        check_keys(data, CONFIG_SECTIONS, "config sections")
+    except ValueError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
     for sec in ("env", "ppo", "loop"):
         if sec in data and not isinstance(data[sec], dict):
             raise ConfigError(f"{path}: '{sec}' must be a mapping")
@@ -87,18 +89,21 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         raise ConfigError(f"invalid loop parameter: {exc}") from None
     image_obs = (user.get("env") or {}).get("observation") == "pixels"
     try:
-        ppo = PPOConfig(**{**({"network": "cnn"} if image_obs else {}), **user.get("ppo", {})})
+        ppo = from_mapping(
+            PPOConfig, {**({"network": "cnn"} if image_obs else {}), **user.get("ppo", {})}, "ppo parameters"
+        )
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"invalid ppo parameter: {exc}") from None
     trainer = trainer or user.get("trainer", "ppo")
     if trainer not in ("ppo", "optimal"):
         raise ConfigError(f"unknown trainer '{trainer}': choose ppo or optimal")
-    from vcrl.envs.backend import OBSERVATIONS
+    from vcrl.backends import OBSERVATIONS
 
     env = {"observation": "index", **user.get("env", {})}
-    unknown = set(env) - ENV_KEYS
-    if unknown:
-        raise ConfigError(f"unknown env parameters: {', '.join(sorted(map(str, unknown)))}")
+    try:
+        check_keys(env, ENV_KEYS, "env parameters")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     if env["observation"] not in OBSERVATIONS:
         raise ConfigError(f"unknown observation {env['observation']!r}: choose one of {', '.join(OBSERVATIONS)}")
     if env["observation"] == "pixels":
@@ -116,7 +121,7 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         raise ConfigError("env 'pixels' settings need env observation: pixels")
     elif ppo.network == "cnn":
         raise ConfigError("ppo network 'cnn' needs image observations (env observation: pixels)")
-    versions = {}
+    versions: dict[str, str | None] = {}
     for pkg in ("numpy", "scipy", "jax", "jaxlib", "flax", "optax", "minigrid", "gymnasium", "pyscipopt"):
         try:
             versions[pkg] = metadata.version(pkg)
@@ -138,7 +143,7 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
 
 def build(config: dict):
     """Backend and loop configuration from a resolved configuration."""
-    from vcrl.envs.backend import LabyrinthBackend
+    from vcrl.backends import LabyrinthBackend
     from vcrl.envs.layout import layout_from_dict
 
     lay = layout_from_dict(yamlio.load(config["layout"]["text"]), source=config["layout"]["source"])
@@ -173,6 +178,7 @@ def resume(out: Path, on_event=None) -> tuple[dict, RunDir]:
     loop = ICRL(backend, icrl_cfg, rundir, on_event)
     saved = rundir.state()
     state = LoopState.from_dict(saved) if saved is not None else None
+    rundir.trim_train_log(state.iteration if state is not None else 0)
     if state is not None:
         loop.policies = rundir.load_policies(state, backend)
     state = loop.run(state)
@@ -180,15 +186,16 @@ def resume(out: Path, on_event=None) -> tuple[dict, RunDir]:
 
 
 def finish(loop: ICRL, state: LoopState, rundir: RunDir) -> dict:
-    out = summary(state, loop.config, loop.spec, loop.delta, getattr(loop.backend, "tabular", False))
+    out = stamp(summary(state, loop.config, loop.spec, loop.delta, Capability.EXACT in loop.backend.capabilities))
     rundir.write_json("summary.json", out)
     return out
 
 
 def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> dict:
-    """Re-check a run's saved policies without training: exact sigma where tabular, fresh rollouts, composite."""
-    from vcrl.hlm import build_hlm, max_reach
-    from vcrl.icrl import certified_spec, derive_seed
+    """Re-check a run's saved policies without training: exact sigma where the backend is exact, fresh rollouts."""
+    from vcrl.icrl import derive_seed, guaranteed_plan
+    from vcrl.icrl.backend import exact_backend
+    from vcrl.verify import composite_success, subsystem_success
     from vcrl.verify.estimate import subsystem_confidence
 
     rundir = RunDir.open(out)
@@ -199,6 +206,7 @@ def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> d
         raise RunDirError(f"{out} has no completed iteration to verify")
     state = LoopState.from_dict(saved)
     policies = rundir.load_policies(state, backend)
+    exact_be = exact_backend(backend)
     n = rollouts or cfg.estimate_rollouts
     base = derive_seed(cfg.seed if seed is None else seed, 10**6, 0, 3)
     conf = subsystem_confidence(cfg.confidence, len(backend.spec.subsystems))
@@ -206,7 +214,7 @@ def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> d
     for k, c in enumerate(backend.spec.subsystems):
         pol = policies.get(c.name)
         est = backend.estimate(c.name, pol, n, conf, base + k)
-        exact = backend.exact(c.name, pol) if backend.tabular else None
+        exact = None if exact_be is None else subsystem_success(exact_be.mdp, c, exact_be.table(c.name, pol))
         subs[c.name] = {
             "trained": pol is not None,
             "steps": state.subsystems[c.name].steps,
@@ -218,18 +226,20 @@ def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> d
         }
         if exact is not None:
             state.subsystems[c.name].lower_bound = exact.infimum
-    delta = cfg.delta if cfg.delta is not None else backend.spec.task.delta
-    hlm = build_hlm(certified_spec(backend.spec, state, delta))
-    plan = max_reach(hlm, hlm.lower)
-    comp = backend.composite(hlm, plan.policy, policies, max(n, 300), base + 99)
+    hlm, plan = guaranteed_plan(backend.spec, state)
+    exact_value = None
+    if exact_be is not None:
+        tables = {name: exact_be.table(name, policies.get(name)) for name in hlm.names}
+        exact_value = float(composite_success(exact_be.mdp, hlm, plan.policy, tables))
+    comp = backend.composite_rollouts(hlm, plan.policy, policies, max(n, 300), base + 99)
     return {
         "run": str(out),
         "route": list(plan.path),
         "guaranteed_success": plan.value,
-        "exact_success": comp["exact"],
-        "empirical_success": comp["successes"] / comp["rollouts"],
-        "rollouts": comp["rollouts"],
-        "theorem1_holds": comp["exact"] is None or comp["exact"] >= plan.value - 1e-9,
+        "exact_success": exact_value,
+        "empirical_success": comp.successes / comp.rollouts,
+        "rollouts": comp.rollouts,
+        "theorem1_holds": exact_value is None or exact_value >= plan.value - 1e-9,
         "subsystems": subs,
     }
 
@@ -240,10 +250,11 @@ def monolithic(layout: str, user: dict, seed: int, max_steps: int, delta: float 
     Trains in chunks of the loop's N_train steps until the exact success of
     the task policy (tabular) reaches 1 - delta or `max_steps` is spent.
     """
+    from vcrl.backends import LabyrinthBackend
+    from vcrl.backends.trainers import PPOTrainer
     from vcrl.envs import jax_env as je
-    from vcrl.envs.backend import LabyrinthBackend
     from vcrl.envs.layout import load_layout
-    from vcrl.verify.exact import subtask_success
+    from vcrl.verify import subtask_success
 
     t0 = time.perf_counter()
     config = resolve(layout, user, seed, delta)
@@ -251,19 +262,23 @@ def monolithic(layout: str, user: dict, seed: int, max_steps: int, delta: float 
     ppo = dict(config["ppo"])
     ppo["hidden"] = tuple(ppo["hidden"])
     backend = LabyrinthBackend(lay, ppo=ppo, **config["env"])
-    params = je.make_params(lay, None)
+    params: Any = je.make_params(lay, None)
+    trainer = backend.trainer
+    assert isinstance(trainer, PPOTrainer)
     if backend.observation == "pixels":  # egocentric images by lookup, as in the ICRL backend
         from vcrl.envs.pixels import PixelParams
 
-        params = PixelParams(params, backend.features)
+        params = PixelParams(params, trainer.features)
     d = config["loop"]["delta"] if config["loop"]["delta"] is not None else lay.delta
     chunk = config["loop"]["n_train"]
-    state = backend.algo.init(params, seed)
+    horizon = lay.task_horizon
+    assert horizon is not None  # set in Layout.__post_init__
+    state = trainer.algo.init(params, seed)
     success, curve = 0.0, []
     while int(state.steps) < max_steps:
-        state = backend.algo.train(state, params, min(chunk, max_steps - int(state.steps)))
-        table = backend.table(None, state)  # the task policy over every tabular state
-        success = subtask_success(backend.mdp, table, {lay.initial_state}, lay.target, lay.task_horizon).infimum
+        state = trainer.algo.train(state, params, min(chunk, max_steps - int(state.steps)))
+        table = trainer.table("task", state)  # the task policy over every tabular state
+        success = subtask_success(backend.mdp, table, {lay.initial_state}, lay.target, horizon).infimum
         curve.append((int(state.steps), success))
         if on_event:
             on_event({"event": "monolithic", "steps": int(state.steps), "success": success})

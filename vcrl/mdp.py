@@ -60,9 +60,7 @@ class TabularMDP:
         """The (S, S) transition matrix of one action, duplicates summed."""
         n = self.n_states
         rows = np.repeat(np.arange(n), self.next_states.shape[2])
-        return sp.csr_matrix(
-            (self.probs[:, action].ravel(), (rows, self.next_states[:, action].ravel())), shape=(n, n)
-        )
+        return sp.csr_matrix((self.probs[:, action].ravel(), (rows, self.next_states[:, action].ravel())), shape=(n, n))
 
     def transitions(self) -> list[tuple[int, int, int, float]]:
         """Every (i, a, j, probability) with probability > 0, duplicates merged, sorted."""

@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import re
 from collections import defaultdict
-from fractions import Fraction
 from collections.abc import Iterable, Mapping
+from fractions import Fraction
 from pathlib import Path
 
 from vcrl.envs.layout import Layout, load_layout

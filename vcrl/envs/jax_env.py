@@ -21,17 +21,17 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-from collections.abc import Mapping  # noqa: E402
-from dataclasses import dataclass, replace  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Any, NamedTuple  # noqa: E402
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, NamedTuple
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-from vcrl.envs.layout import LAVA, WALL, Layout, load_layout, start_distribution  # noqa: E402
-from vcrl.envs.tabular import slip_matrix  # noqa: E402
+from vcrl.envs.layout import LAVA, WALL, Layout, load_layout, start_distribution
+from vcrl.envs.tabular import slip_matrix
 
 _DX = np.array([1, 0, -1, 0], dtype=np.int32)
 _DY = np.array([0, 1, 0, -1], dtype=np.int32)
@@ -120,9 +120,11 @@ def make_params(
         )
     states, probs = start_distribution(lay, subsystem, start_weights)
     if subsystem is None:
+        assert lay.task_horizon is not None  # set in Layout.__post_init__
         exit_set, h = lay.target, lay.task_horizon
     else:
         c = lay.subsystem(subsystem)
+        assert c.horizon is not None  # a layout's subsystems always have one (its default)
         exit_set, h = c.exit, c.horizon
     h = int(h if horizon is None else horizon)
     if h <= 0:

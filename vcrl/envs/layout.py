@@ -154,11 +154,7 @@ class Layout:
     def states(self) -> tuple[State, ...]:
         """Every non-wall state (x, y, d), lava included, sorted lexicographically."""
         return tuple(
-            (x, y, d)
-            for x in range(self.width)
-            for y in range(self.height)
-            if self.rows[y][x] != "#"
-            for d in range(4)
+            (x, y, d) for x in range(self.width) for y in range(self.height) if self.rows[y][x] != "#" for d in range(4)
         )
 
     # -- task -------------------------------------------------------------------
@@ -229,14 +225,10 @@ def _check_rows(rows: tuple[str, ...], w: str) -> None:
         raise LayoutError(f"{w}the map is empty")
     for y, row in enumerate(rows):
         if len(row) != len(rows[0]):
-            raise LayoutError(
-                f"{w}the map is ragged: row y={y} has {len(row)} characters, row y=0 has {len(rows[0])}"
-            )
+            raise LayoutError(f"{w}the map is ragged: row y={y} has {len(row)} characters, row y=0 has {len(rows[0])}")
         for x, c in enumerate(row):
             if c not in MAP_CHARS:
-                raise LayoutError(
-                    f"{w}unknown map character {c!r} at (x={x}, y={y}); use one of {' '.join(MAP_CHARS)}"
-                )
+                raise LayoutError(f"{w}unknown map character {c!r} at (x={x}, y={y}); use one of {' '.join(MAP_CHARS)}")
     width, height = len(rows[0]), len(rows)
     if width < 3 or height < 3:
         raise LayoutError(f"{w}the map must be at least 3 x 3, got {width} x {height}")
@@ -255,9 +247,7 @@ def _check_dynamics(lay: Layout) -> None:
     if isinstance(p, bool) or not isinstance(p, int | float) or not 0.0 <= p <= 1.0:
         raise LayoutError(f"{w}the slip probability must be a number in [0, 1], got {p!r}")
     if lay.convention not in SLIP_CONVENTIONS:
-        raise LayoutError(
-            f"{w}unknown slip convention {lay.convention!r}; use one of {', '.join(SLIP_CONVENTIONS)}"
-        )
+        raise LayoutError(f"{w}unknown slip convention {lay.convention!r}; use one of {', '.join(SLIP_CONVENTIONS)}")
     th = lay.task_horizon
     if isinstance(th, bool) or not isinstance(th, int) or th <= 0:
         raise LayoutError(f"{w}task_horizon must be a positive integer, got {th!r}")
@@ -265,11 +255,7 @@ def _check_dynamics(lay: Layout) -> None:
 
 def _check_state(lay: Layout, s: Any, what: str) -> None:
     w = lay._where
-    ok = (
-        isinstance(s, tuple)
-        and len(s) == 3
-        and all(isinstance(v, int) and not isinstance(v, bool) for v in s)
-    )
+    ok = isinstance(s, tuple) and len(s) == 3 and all(isinstance(v, int) and not isinstance(v, bool) for v in s)
     if not ok:
         raise LayoutError(f"{w}{what} {s!r} is not a state [x, y, d] of integers")
     x, y, d = s

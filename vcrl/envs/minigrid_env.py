@@ -80,9 +80,11 @@ class LabyrinthEnv(MiniGridEnv):
         self.subsystem = subsystem
         self.observation = observation
         if subsystem is None:
+            assert lay.task_horizon is not None  # set in Layout.__post_init__
             self.exit_set, default_h = lay.target, lay.task_horizon
         else:
             c = lay.subsystem(subsystem)
+            assert c.horizon is not None  # a layout's subsystems always have one (its default)
             self.exit_set, default_h = c.exit, c.horizon
         self.horizon = int(default_h if horizon is None else horizon)
         if self.horizon <= 0:
@@ -145,7 +147,8 @@ class LabyrinthEnv(MiniGridEnv):
             v = np.zeros(w + h + 4, dtype=np.float32)
             v[[x, w + y, w + h + d]] = 1.0
             return v
-        return self.grid.render(self.tile_size, self.agent_pos, self.agent_dir, highlight_mask=None)
+        pos = (int(self.agent_pos[0]), int(self.agent_pos[1]))
+        return self.grid.render(self.tile_size, pos, self.agent_dir, highlight_mask=None)
 
     # -- state -------------------------------------------------------------------
 

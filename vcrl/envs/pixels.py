@@ -36,22 +36,20 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-from dataclasses import asdict, dataclass, fields  # noqa: E402
-from functools import lru_cache  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
 
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
+from gymnasium import spaces
+from minigrid.minigrid_env import MiniGridEnv
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-from gymnasium import spaces  # noqa: E402
-from minigrid.minigrid_env import MiniGridEnv  # noqa: E402
-
-from vcrl import yamlio  # noqa: E402
-from vcrl.envs import jax_env as je  # noqa: E402
-from vcrl.envs.layout import Layout, load_layout  # noqa: E402
-from vcrl.envs.minigrid_env import LabyrinthEnv  # noqa: E402
+from vcrl.envs import jax_env as je
+from vcrl.envs.layout import Layout, load_layout
+from vcrl.envs.minigrid_env import LabyrinthEnv
+from vcrl.fields import from_mapping
 
 DEFAULT_TILE_SIZE = 6
 NATURE_CNN_MIN_SIDE = 36  # 8x8/4 -> 4x4/2 -> 3x3/1 with valid padding leaves >= 1 x 1 only from 36 pixels on
@@ -93,13 +91,7 @@ class PixelConfig:
             return cls()
         if isinstance(data, PixelConfig):
             return data
-        if not isinstance(data, dict):
-            raise ValueError(f"the pixels settings must be a mapping, got {data!r}")
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown pixels settings: {', '.join(sorted(map(str, unknown)))} (known: {', '.join(sorted(known))})")
-        return cls(**data)
+        return from_mapping(cls, data, "pixels settings")
 
     def check_cnn(self) -> None:
         """The Nature CNN's valid convolutions need >= 36 pixels per side."""
@@ -205,8 +197,13 @@ class PixelParams:
     images: jax.Array
 
 
-def make_pixel_params(layout: Layout | str | Path, subsystem: str | None = None, images: np.ndarray | None = None,
-                      pixels: PixelConfig | dict | None = None, **kwargs) -> PixelParams:
+def make_pixel_params(
+    layout: Layout | str | Path,
+    subsystem: str | None = None,
+    images: np.ndarray | None = None,
+    pixels: PixelConfig | dict | None = None,
+    **kwargs,
+) -> PixelParams:
     """The JAX environment's arrays of one subsystem, with the image table (`pixel_table` unless given)."""
     lay = load_layout(layout)
     if images is None:
@@ -231,87 +228,3 @@ def pixel_step(key, state, action, params: PixelParams):
 
 def pixel_start(row, params: PixelParams):
     return je.EnvState(row[0], row[1], row[2], jnp.zeros((), jnp.int32))
-
-
-def batched_action_probs(algo, params, images, batch: int = 128) -> np.ndarray:
-    """`algo.action_probs` over many images in fixed-size batches (the last one padded: one compile, bounded memory).
-
-    Row i is pi(. | images[i]): with the image table this is the vision
-    policy as a table over tabular states, the input of exact verification.
-    """
-    images = jnp.asarray(images)
-    n = images.shape[0]
-    out = []
-    for i in range(0, n, batch):
-        chunk = images[i : i + batch]
-        k = chunk.shape[0]
-        if k < batch:
-            chunk = jnp.concatenate([chunk, jnp.zeros((batch - k, *chunk.shape[1:]), chunk.dtype)])
-        out.append(algo.action_probs(params, chunk)[:k])
-    return np.concatenate(out) if out else np.zeros((0, algo.env.n_actions))
-
-
-@lru_cache(maxsize=1)
-def pixel_functional_env():
-    """The `FunctionalEnv` for vcrl's PPO: image features by table lookup (one object, so compiles are shared)."""
-    from vcrl.learn.ppo import FunctionalEnv
-
-    return FunctionalEnv(pixel_reset, pixel_step, observe_pixels, pixel_start, n_actions=3)
-
-
-# -- pictures for the report --------------------------------------------------------------------------
-
-
-def view_grid(images: np.ndarray, labels: list[str], path: str | Path, columns: int = 4, title: str | None = None) -> Path:
-    """Save a PNG grid of egocentric views (matplotlib), each captioned; returns the path."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    n = len(images)
-    cols = max(1, min(columns, n))
-    rows = -(-n // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(2.2 * cols, 2.4 * rows), squeeze=False)
-    for k, ax in enumerate(axes.flat):
-        ax.set_xticks([])
-        ax.set_yticks([])
-        if k < n:
-            ax.imshow(images[k], interpolation="nearest")
-            ax.set_title(labels[k], fontsize=8)
-        else:
-            ax.axis("off")
-    if title:
-        fig.suptitle(title, fontsize=10)
-    path = Path(path)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
-
-
-def route_views(config: dict, route: list[str], path: str | Path, limit: int = 12) -> Path:
-    """The egocentric views a run's policies see at the entry and exit states of its route, as a PNG grid.
-
-    `config` is a run's config.yaml (its layout text and `env.pixels`); with
-    no route, every subsystem's entry and exit states are shown (up to `limit`).
-    """
-    from vcrl.envs.layout import layout_from_dict
-
-    lay = layout_from_dict(yamlio.load(config["layout"]["text"]), source=config["layout"]["source"])
-    cfg = PixelConfig.from_dict((config.get("env") or {}).get("pixels"))
-    names = [n for n in route if n in lay.names] or list(lay.names)
-    arrows = "ESWN"
-    states, labels = [], []
-    for n in names:
-        c = lay.subsystem(n)
-        for what, group in (("entry", c.entry), ("exit", c.exit)):
-            s = sorted(group)[0]
-            if s not in states:
-                states.append(s)
-                labels.append(f"{n} {what} ({s[0]}, {s[1]}, {arrows[s[2]]})")
-    states, labels = states[:limit], labels[:limit]
-    index = {s: i for i, s in enumerate(lay.states)}
-    table = pixel_table(lay, cfg)
-    images = np.stack([table[index[s]] for s in states])
-    title = f"egocentric views: {cfg.view_size} x {cfg.view_size} cells, tile {cfg.tile_size} -> {cfg.side} x {cfg.side} RGB"
-    return view_grid(images, labels, path, columns=4, title=title)

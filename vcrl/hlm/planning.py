@@ -11,6 +11,7 @@ recomputed as exact products along that tree.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,7 +40,7 @@ class MetaPolicy:
         object.__setattr__(self, "rows", tuple(dict(r) for r in rows))
 
     @classmethod
-    def deterministic(cls, hlm: HLM, choice: dict[int, str | int]) -> MetaPolicy:
+    def deterministic(cls, hlm: HLM, choice: Mapping[int, str | int]) -> MetaPolicy:
         """From a map HLM state -> subsystem (name or index); states left out choose nothing."""
         rows: list[dict[int, float]] = [{} for _ in range(hlm.n_states)]
         for s, c in choice.items():
@@ -186,10 +187,11 @@ def max_reach(hlm: HLM, p, graph: ShortestPathGraph | None = None) -> Plan:
     done = np.zeros(hlm.n_states, bool)
     done[hlm.goal] = True
     choice: dict[int, int] = {}
-    for s in np.flatnonzero(np.isfinite(dist)):
-        chain = []  # walk the tree towards the goal until a state with a known value
+    for start in np.flatnonzero(np.isfinite(dist)):
+        chain: list[int] = []  # walk the tree towards the goal until a state with a known value
+        s = int(start)
         while not done[s]:
-            chain.append(int(s))
+            chain.append(s)
             s = int(pred[s])
         for s in reversed(chain):
             t = int(pred[s])

@@ -3,7 +3,8 @@
 A policy file is a NumPy `.npz` archive (no pickles) holding
 - `__meta__`: UTF-8 JSON with
     format          "vcrl-policy"
-    format_version  FORMAT_VERSION (an integer; bumped on any incompatible change)
+    schema_version  SCHEMA_VERSION (an integer; bumped on any incompatible change;
+                    docs/schemas/policy.schema.json; version 1 files called it format_version)
     vcrl_version    the vcrl version that wrote it
     subsystem       {name, entry, exit, horizon} of the subsystem it was trained for
     steps           environment steps trained
@@ -34,7 +35,7 @@ from vcrl import __version__
 from vcrl.atomic import write_atomic
 
 FORMAT = "vcrl-policy"
-FORMAT_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 class PolicyFileError(ValueError):
@@ -48,13 +49,22 @@ def _flatten(state):
     return [jax.tree_util.keystr(p) for p, _ in leaves], [np.asarray(x) for _, x in leaves]
 
 
-def save_policy(path: str | Path, state: Any, *, subsystem: dict, steps: int, algorithm: str, config: dict, extra: dict | None = None) -> None:
+def save_policy(
+    path: str | Path,
+    state: Any,
+    *,
+    subsystem: dict,
+    steps: int,
+    algorithm: str,
+    config: dict,
+    extra: dict | None = None,
+) -> None:
     """Write a policy state and its metadata to `path` atomically (temporary file, then rename)."""
     path = Path(path)
     paths, leaves = _flatten(state)
     meta = {
         "format": FORMAT,
-        "format_version": FORMAT_VERSION,
+        "schema_version": SCHEMA_VERSION,
         "vcrl_version": __version__,
         "subsystem": subsystem,
         "steps": int(steps),
@@ -70,13 +80,14 @@ def save_policy(path: str | Path, state: Any, *, subsystem: dict, steps: int, al
     write_atomic(path, buf.getvalue())
 
 
-def check_header(meta, where, fmt: str = FORMAT, version: int = FORMAT_VERSION, what: str = "policy") -> dict:
-    """Check a policy file's format name and version; raise PolicyFileError naming `where` otherwise."""
+def check_header(meta, where, fmt: str = FORMAT, version: int = SCHEMA_VERSION, what: str = "policy") -> dict:
+    """Check a policy file's format name and schema version; raise PolicyFileError naming `where` otherwise."""
     if not isinstance(meta, dict) or meta.get("format") != fmt:
         raise PolicyFileError(f"{where} is not a vcrl {what} file")
-    if meta.get("format_version") != version:
+    found = meta.get("schema_version", meta.get("format_version"))  # version 1 files: format_version
+    if found != version:
         raise PolicyFileError(
-            f"{where} has {what} format version {meta.get('format_version')} (written by vcrl "
+            f"{where} has {what} schema version {found} (written by vcrl "
             f"{meta.get('vcrl_version')}); this vcrl {__version__} reads version {version}"
         )
     return meta

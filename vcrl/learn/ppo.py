@@ -23,16 +23,16 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-from collections.abc import Callable  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-from functools import lru_cache  # noqa: E402
-from typing import Any, NamedTuple  # noqa: E402
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cache
+from typing import Any, NamedTuple
 
-import flax.linen as nn  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import optax  # noqa: E402
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
 
 
 class FunctionalEnv(NamedTuple):
@@ -92,12 +92,22 @@ class PPOConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
                 raise ValueError(f"{name} must be positive (an integer), got {v!r}")
         for name in (
-            "gamma", "gae_lambda", "clip", "ent_coef", "vf_coef", "learning_rate", "max_grad_norm", "adam_eps", "value_head_gain"
+            "gamma",
+            "gae_lambda",
+            "clip",
+            "ent_coef",
+            "vf_coef",
+            "learning_rate",
+            "max_grad_norm",
+            "adam_eps",
+            "value_head_gain",
         ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or v < 0:
                 raise ValueError(f"{name} must be a non-negative number, got {v!r}")
-        if isinstance(self.hidden, str) or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in self.hidden):
+        if isinstance(self.hidden, str) or not all(
+            isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in self.hidden
+        ):
             raise ValueError(f"hidden must be a list of positive integers, got {self.hidden!r}")
         if self.rollout_size % self.minibatch_size:
             raise ValueError(
@@ -250,6 +260,99 @@ def sample(key, dist, continuous: bool):
     return jax.random.categorical(key, dist)
 
 
+def bootstrap_timeouts(reward, truncated, final_value, gamma: float):
+    """The reward PPO trains on: `reward + gamma * V(final observation)` on a time-out, else `reward`.
+
+    A time-out (`truncated`, the horizon reached) is not a failure of the value function, so
+    the step's target keeps the value of the state it stopped in (SB3's convention); `gae`
+    then cuts the recursion there as at any episode end.
+    """
+    return reward + gamma * final_value * truncated
+
+
+def gae(values, rewards, dones, last_value, gamma: float, gae_lambda: float):
+    """Generalised advantage estimates and returns of a rollout (Schulman et al. 2017, eqs. (11)-(12)).
+
+    `values`, `rewards`, `dones` have shape (T, ...) (time first; any batch shape after it),
+    `last_value` the batch shape: V of the observation after the last step.  Row t holds
+    V(s_t), the reward r_t of the step from s_t, and whether that step ended the episode; when
+    it did, s_{t+1} is the next episode's first state, so `nonterminal_t = 1 - done_t` cuts
+    the recursion there:
+
+        delta_t = r_t + gamma * nonterminal_t * V(s_{t+1}) - V(s_t)
+        A_t     = delta_t + gamma * lambda * nonterminal_t * A_{t+1},   A_T = 0, V(s_T) = last_value
+
+    Returns (A, A + values): the advantages and the value targets (lambda-returns).  A time-out
+    (truncation) is an episode end like any other here; PPO bootstraps it by folding
+    gamma * V(final observation) into that step's reward before calling this (SB3's convention).
+    `gamma` and `gae_lambda` are Python floats (constants of the compiled update).
+    """
+
+    def back(carry, x):
+        adv_next, v_next = carry
+        v, r, d = x
+        nonterminal = 1.0 - d.astype(jnp.float32)
+        delta = r + gamma * v_next * nonterminal - v
+        adv = delta + gamma * gae_lambda * nonterminal * adv_next
+        return (adv, v), adv
+
+    _, adv = jax.lax.scan(back, (jnp.zeros_like(last_value), last_value), (values, rewards, dones), reverse=True)
+    return adv, adv + values
+
+
+def ppo_loss(
+    logp, logp_old, adv, value, ret, ent, clip: float, vf_coef: float, ent_coef: float, normalize_advantage: bool
+):
+    """PPO's minibatch loss and its statistics, from the network's outputs on the minibatch.
+
+    `logp`: log pi_theta(a | s) of the minibatch's actions under the current parameters,
+    `logp_old`: the same under the rollout's parameters, `adv`: their advantages, `value`:
+    V_theta(s), `ret`: the value targets, `ent`: the policy's entropy at each s (all of shape (B,)).
+    With r = exp(logp - logp_old) and A the advantages (standardised over the minibatch,
+    (A - mean) / (std + 1e-8) with the population std, when `normalize_advantage`, as SB3):
+
+        policy_loss = mean(max(-A r, -A clip(r, 1 - clip, 1 + clip)))     (-L^CLIP, eq. (7))
+        value_loss  = mean((ret - value)^2)
+        entropy     = mean(ent)
+        loss        = policy_loss + vf_coef * value_loss - ent_coef * entropy
+
+    Returns (loss, stats): stats holds those four and SB3's diagnostics, which take no part in
+    the gradient: approx_kl = mean((r - 1) - log r) (an unbiased, non-negative estimator of
+    KL(pi_old || pi_theta)), clip_fraction = mean(|r - 1| > clip).
+    """
+    if normalize_advantage:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    log_ratio = logp - logp_old
+    ratio = jnp.exp(log_ratio)
+    pg = jnp.maximum(-adv * ratio, -adv * jnp.clip(ratio, 1 - clip, 1 + clip)).mean()
+    v_loss = jnp.mean((ret - value) ** 2)
+    ent = ent.mean()
+    loss = pg + vf_coef * v_loss - ent_coef * ent
+    stats = {
+        "loss": loss,
+        "policy_loss": pg,
+        "value_loss": v_loss,
+        "entropy": ent,
+        "approx_kl": jnp.mean((ratio - 1) - log_ratio),
+        "clip_fraction": jnp.mean((jnp.abs(ratio - 1) > clip).astype(jnp.float32)),
+    }
+    return loss, jax.lax.stop_gradient(stats)
+
+
+def explained_variance(values, returns):
+    """1 - Var[returns - values] / Var[returns] (SB3's), NaN when Var[returns] = 0.
+
+    1: the values predict the returns exactly; 0: no better than a constant; negative: worse.
+    With a constant target the ratio is undefined and, as SB3, this is NaN (for instance
+    before the first reward under a sparse reward and a zero value head).  "Constant" is
+    tested exactly (all returns equal), not on the float32 variance, which rounding can
+    leave a little above 0 for equal returns (and SB3's test `var == 0` then misses).
+    """
+    constant = jnp.min(returns) == jnp.max(returns)
+    var_ret = jnp.where(constant, 1.0, jnp.var(returns))
+    return jnp.where(constant, jnp.nan, 1 - jnp.var(returns - values) / var_ret)
+
+
 class PPOState(NamedTuple):
     """Everything needed to continue training exactly where it stopped."""
 
@@ -304,7 +407,18 @@ class PPO:
         return _init_fn(self)(env_params, jax.random.PRNGKey(seed))
 
     def train(self, state: PPOState, env_params, n_steps: int, callback: Callable | None = None) -> PPOState:
-        """Continue training for at least `n_steps` environment steps (whole rollouts; 0 trains nothing)."""
+        """Continue training for at least `n_steps` environment steps (whole rollouts; 0 trains nothing).
+
+        After each update `callback(i, n_updates, state, metrics)` (i from 1), where `metrics` holds
+        scalar arrays with SB3's names and definitions (see `ppo_loss`, `explained_variance`):
+        loss, policy_loss, value_loss, entropy, approx_kl, clip_fraction -- each averaged over all
+        minibatches of all epochs (SB3 logs the same averages, except that its `train/loss` is the
+        last minibatch's and its `train/entropy_loss` is -entropy); explained_variance of the
+        rollout's values against its GAE returns (NaN when the returns are constant); episodes,
+        the episodes that ended in the rollout (terminated or truncated); successes, the sum of
+        the environment's rewards over the rollout (without the time-out bootstrap), which counts
+        successes under a reward of 1 on success.
+        """
         if n_steps <= 0:
             return state
         update = _update_fn(self)
@@ -321,7 +435,7 @@ class PPO:
         return p / p.sum(axis=-1, keepdims=True)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _init_fn(algo: PPO):
     env, c, net = algo.env, algo.config, algo.network
 
@@ -337,7 +451,7 @@ def _init_fn(algo: PPO):
     return init
 
 
-@lru_cache(maxsize=None)
+@cache
 def _probs_fn(algo: PPO):
     net = algo.network
     return jax.jit(lambda params, x: jax.nn.softmax(net.apply(params, x)[0]))
@@ -348,7 +462,7 @@ def _split_tables(params) -> tuple[dict, dict]:
     from flax.traverse_util import flatten_dict
 
     flat = flatten_dict(params)
-    is_table = lambda path: path[-1] == "kernel" and path[-2].startswith("OneHotDense")  # noqa: E731
+    is_table = lambda path: path[-1] == "kernel" and path[-2].startswith("OneHotDense")
     return {k: v for k, v in flat.items() if not is_table(k)}, {k: v for k, v in flat.items() if is_table(k)}
 
 
@@ -373,7 +487,7 @@ def _sparse_step(c: PPOConfig, tx, grad_fn, params, opt_state, mb):
     b = idx.shape[0]
     dense, tables = _split_tables(params)
     rows = {k: t[idx] for k, t in tables.items()}
-    (loss, aux), (g_dense, g_rows) = grad_fn(dense, rows, (jnp.arange(b, dtype=idx.dtype), *rest))
+    (_, stats), (g_dense, g_rows) = grad_fn(dense, rows, (jnp.arange(b, dtype=idx.dtype), *rest))
     u, inv = jnp.unique(idx, size=b, fill_value=next(iter(tables.values())).shape[0], return_inverse=True)
     g_u = {k: jax.ops.segment_sum(g, inv.reshape(-1), num_segments=b) for k, g in g_rows.items()}
     norm = optax.tree.norm((g_dense, g_u))
@@ -394,10 +508,10 @@ def _sparse_step(c: PPOConfig, tx, grad_fn, params, opt_state, mb):
         step = -c.learning_rate * m_hat / (jnp.sqrt(v_hat) + c.adam_eps)
         new_tables[k] = table.at[u].add(step, mode="drop")
         new_moments[k] = (m.at[u].set(m_u, mode="drop"), v.at[u].set(v_u, mode="drop"))
-    return _merge_tables(dense, new_tables), (dense_state, new_moments), (loss, *aux)
+    return _merge_tables(dense, new_tables), (dense_state, new_moments), stats
 
 
-@lru_cache(maxsize=None)
+@cache
 def _update_fn(algo: PPO):
     """One PPO iteration (rollout of n_envs x n_steps, GAE, n_epochs of minibatch updates), jitted."""
     env, c, net, cont = algo.env, algo.config, algo.network, algo.continuous
@@ -415,37 +529,21 @@ def _update_fn(algo: PPO):
         env_action = jnp.clip(action, env.action_low, env.action_high) if cont else action
         out = v_step(jax.random.split(k_step, c.n_envs), env_state, env_action, env_params)
         done = out.terminated | out.truncated
-        # Time-outs are not failures of the value function: bootstrap from the final state (as SB3).
         _, final_value = net.apply(params, v_feat(out.state, env_params))
-        reward = out.reward + c.gamma * final_value * out.truncated
+        reward = bootstrap_timeouts(out.reward, out.truncated, final_value, c.gamma)
         fresh, _ = v_reset(jax.random.split(k_reset, c.n_envs), env_params)
-        nxt = jax.tree.map(lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b), fresh, out.state)
+        nxt = jax.tree.map(
+            lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b), fresh, out.state
+        )
         transition = (feats, action, logp, value, reward, done, out.reward)
         return (params, nxt, v_feat(nxt, env_params), key, env_params), transition
-
-    def gae(values, rewards, dones, last_value):
-        def back(carry, x):
-            adv_next, v_next = carry
-            v, r, d = x
-            nonterminal = 1.0 - d.astype(jnp.float32)
-            delta = r + c.gamma * v_next * nonterminal - v
-            adv = delta + c.gamma * c.gae_lambda * nonterminal * adv_next
-            return (adv, v), adv
-
-        _, adv = jax.lax.scan(back, (jnp.zeros_like(last_value), last_value), (values, rewards, dones), reverse=True)
-        return adv, adv + values
 
     def loss_fn(params, batch, net=net):
         feats, action, logp_old, adv, ret = batch
         dist, value = net.apply(params, feats)
         logp = log_prob(dist, action, cont)
-        if c.normalize_advantage:
-            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        ratio = jnp.exp(logp - logp_old)
-        pg = jnp.maximum(-adv * ratio, -adv * jnp.clip(ratio, 1 - c.clip, 1 + c.clip)).mean()
-        v_loss = jnp.mean((ret - value) ** 2)
-        ent = entropy(dist, cont).mean()
-        return pg + c.vf_coef * v_loss - c.ent_coef * ent, (pg, v_loss, ent)
+        ent = entropy(dist, cont)
+        return ppo_loss(logp, logp_old, adv, value, ret, ent, c.clip, c.vf_coef, c.ent_coef, c.normalize_advantage)
 
     # lazy Adam: the loss as a function of the other parameters and the minibatch's table rows,
     # through the same network with a B-row lookup table (row i is the minibatch's i-th state)
@@ -460,7 +558,7 @@ def _update_fn(algo: PPO):
         (params, env_state, feats, key, _), traj = jax.lax.scan(rollout_step, carry, None, c.n_steps)
         t_feats, t_action, t_logp, t_value, t_reward, t_done, t_raw = traj
         _, last_value = net.apply(params, feats)
-        adv, ret = gae(t_value, t_reward, t_done, last_value)
+        adv, ret = gae(t_value, t_reward, t_done, last_value, c.gamma, c.gae_lambda)
         flat = jax.tree.map(lambda x: x.reshape((c.rollout_size,) + x.shape[2:]), (t_feats, t_action, t_logp, adv, ret))
         n_mb = c.rollout_size // c.minibatch_size
 
@@ -475,22 +573,19 @@ def _update_fn(algo: PPO):
                 if algo.sparse:
                     params, opt_state, stats = _sparse_step(c, tx, sparse_grad, params, opt_state, mb)
                     return (params, opt_state), stats
-                (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
+                (_, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
                 updates, opt_state = tx.update(grads, opt_state, params)
-                return (optax.apply_updates(params, updates), opt_state), (loss, *aux)
+                return (optax.apply_updates(params, updates), opt_state), stats
 
             (params, opt_state), stats = jax.lax.scan(minibatch, (params, opt_state), mbs, unroll=min(n_mb, 8))
             return (params, opt_state, key), stats
 
         (params, opt_state, key), stats = jax.lax.scan(epoch, (params, state.opt_state, key), None, c.n_epochs)
-        metrics = {
-            "loss": stats[0].mean(),
-            "policy_loss": stats[1].mean(),
-            "value_loss": stats[2].mean(),
-            "entropy": stats[3].mean(),
-            "episodes": t_done.sum(),
-            "successes": t_raw.sum(),
-        }
+        # the minibatch statistics averaged over all minibatches of all epochs (see ppo_loss), and the rollout's
+        metrics = {k: v.mean() for k, v in stats.items()}
+        metrics["explained_variance"] = explained_variance(t_value.reshape(-1), ret.reshape(-1))
+        metrics["episodes"] = t_done.sum()
+        metrics["successes"] = t_raw.sum()
         new = PPOState(params, opt_state, env_state, feats, key, state.steps + c.rollout_size)
         return new, metrics
 

@@ -6,13 +6,13 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-from functools import lru_cache  # noqa: E402
+from functools import cache
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-from vcrl.learn.ppo import PPO, sample  # noqa: E402
+from vcrl.learn.ppo import PPO, sample
 
 
 def rollout_counts(algo: PPO, params, env_params, starts: np.ndarray, n_per_start: int, max_steps: int, seed: int):
@@ -30,7 +30,7 @@ def rollout_counts(algo: PPO, params, env_params, starts: np.ndarray, n_per_star
     return succ.astype(np.int64), int(np.asarray(steps).sum())
 
 
-@lru_cache(maxsize=None)
+@cache
 def _rollout_fn(algo: PPO, max_steps: int):
     env, net, cont = algo.env, algo.network, algo.continuous
     if env.start is None:
@@ -54,7 +54,9 @@ def _rollout_fn(algo: PPO, max_steps: int):
             success = success | (live & (out.reward > 0))
             steps = steps + live.astype(jnp.int32)
             done = done | out.terminated | out.truncated
-            state = jax.tree.map(lambda new, old: jnp.where(live.reshape(live.shape + (1,) * (new.ndim - 1)), new, old), out.state, state)
+            state = jax.tree.map(
+                lambda new, old: jnp.where(live.reshape(live.shape + (1,) * (new.ndim - 1)), new, old), out.state, state
+            )
             return (state, done, success, steps, key), None
 
         zeros = jnp.zeros(n, bool)

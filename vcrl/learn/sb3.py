@@ -38,7 +38,7 @@ https://stable-baselines3.readthedocs.io/en/master/guide/save_format.html),
 `NAME.zip`, plus a JSON sidecar `NAME.json` with vcrl's metadata:
 
     format          "vcrl-sb3-policy"
-    format_version  FORMAT_VERSION (bumped on any incompatible change)
+    schema_version  SCHEMA_VERSION (bumped on any incompatible change; version 1 called it format_version)
     vcrl_version, sb3_version, torch_version
     algorithm       the SB3 class name, e.g. "PPO"
     policy          the policy name or class name
@@ -78,7 +78,7 @@ from vcrl.atomic import write_atomic
 from vcrl.learn.io import PolicyFileError, check_header
 
 FORMAT = "vcrl-sb3-policy"
-FORMAT_VERSION = 1
+SCHEMA_VERSION = 2
 
 #: The paper's PPO settings (appendix), in SB3's argument names; n_steps is per environment.
 PAPER_PPO = {
@@ -183,8 +183,13 @@ class SB3Trainer:
         if isinstance(algorithm, str):
             cls = getattr(sb3, algorithm, None)
             if not (isinstance(cls, type) and issubclass(cls, BaseAlgorithm)):
-                known = ", ".join(sorted(n for n in dir(sb3) if isinstance(getattr(sb3, n), type)
-                                         and issubclass(getattr(sb3, n), BaseAlgorithm)))
+                known = ", ".join(
+                    sorted(
+                        n
+                        for n in dir(sb3)
+                        if isinstance(getattr(sb3, n), type) and issubclass(getattr(sb3, n), BaseAlgorithm)
+                    )
+                )
                 raise ValueError(f"unknown Stable-Baselines3 algorithm {algorithm!r}; use one of {known} or a class")
         elif isinstance(algorithm, type) and issubclass(algorithm, BaseAlgorithm):
             cls = algorithm
@@ -233,13 +238,15 @@ class SB3Trainer:
         kwargs = dict(self.algo_kwargs)
         if self.policy_kwargs is not None:
             kwargs["policy_kwargs"] = self.policy_kwargs
-        return self.algorithm(self.policy, self.make_vec_env(subsystem), seed=int(seed), device=self.device,
-                              verbose=0, **kwargs)
+        return self.algorithm(
+            self.policy, self.make_vec_env(subsystem), seed=int(seed), device=self.device, verbose=0, **kwargs
+        )
 
     # -- the Trainer interface ------------------------------------------------------
 
-    def train(self, subsystem: str, state: SB3State | None, n_steps: int, seed: int = 0,
-              callback: Any = None) -> SB3State:
+    def train(
+        self, subsystem: str, state: SB3State | None, n_steps: int, seed: int = 0, callback: Any = None
+    ) -> SB3State:
         """Train `subsystem` for at least `n_steps` environment steps (whole rollouts for on-policy algorithms)."""
         if isinstance(n_steps, bool) or int(n_steps) != n_steps or n_steps < 0:
             raise ValueError(f"n_steps must be a non-negative integer, got {n_steps!r}")
@@ -287,7 +294,7 @@ class SB3Trainer:
         try:
             with torch.no_grad():
                 for i in range(0, len(obs), batch_size):
-                    x, _ = policy.obs_to_tensor(obs[i:i + batch_size])
+                    x, _ = policy.obs_to_tensor(obs[i : i + batch_size])
                     if hasattr(policy, "get_distribution"):
                         dist = policy.get_distribution(x)
                         if not isinstance(dist, CategoricalDistribution):
@@ -313,7 +320,7 @@ class SB3Trainer:
         data = buf.getvalue()
         meta = {
             "format": FORMAT,
-            "format_version": FORMAT_VERSION,
+            "schema_version": SCHEMA_VERSION,
             "vcrl_version": __version__,
             "sb3_version": sb3.__version__,
             "torch_version": torch.__version__,
@@ -342,20 +349,24 @@ class SB3Trainer:
             raise PolicyFileError(f"policy metadata not found: {meta_path}") from None
         except (OSError, ValueError, UnicodeDecodeError) as exc:
             raise PolicyFileError(f"{meta_path} is not a readable vcrl SB3 sidecar ({type(exc).__name__})") from None
-        return check_header(meta, meta_path, FORMAT, FORMAT_VERSION, what="SB3 policy sidecar")
+        return check_header(meta, meta_path, FORMAT, SCHEMA_VERSION, what="SB3 policy sidecar")
 
     def load(self, path: str | Path, subsystem: str | None = None) -> SB3State:
         """Read a saved policy; its environments are fresh copies of make_env(subsystem)."""
         zip_path, meta_path = policy_paths(path)
         meta = self.read_metadata(path)
         if meta.get("algorithm") != self.algorithm_name:
-            raise PolicyFileError(f"{zip_path} holds an SB3 {meta.get('algorithm')} policy; this trainer runs {self.algorithm_name}")
+            raise PolicyFileError(
+                f"{zip_path} holds an SB3 {meta.get('algorithm')} policy; this trainer runs {self.algorithm_name}"
+            )
         if meta.get("policy") != self.policy_name or meta.get("policy_kwargs") != _jsonable(self.policy_kwargs):
             raise PolicyFileError(
                 f"{zip_path} does not fit this trainer: policy {meta.get('policy')} {meta.get('policy_kwargs')}, "
                 f"expected {self.policy_name} {_jsonable(self.policy_kwargs)}"
             )
         name = meta.get("subsystem")
+        if not isinstance(name, str):
+            raise PolicyFileError(f"{meta_path} names no subsystem (got {name!r})")
         if subsystem is not None and name != subsystem:
             raise PolicyFileError(f"{zip_path} was trained for subsystem {name!r}, not {subsystem!r}")
         try:
@@ -372,7 +383,7 @@ class SB3Trainer:
                 saved, _, _ = load_from_zip_file(io.BytesIO(data), device=self.device)
                 if not isinstance(saved, dict) or "observation_space" not in saved:
                     raise ValueError("no data")
-            except Exception as exc:  # noqa: BLE001 - any failure to unzip, unpickle or read the state dicts
+            except Exception as exc:
                 raise PolicyFileError(f"{zip_path} is not a readable SB3 model ({type(exc).__name__})") from None
             venv = self.make_vec_env(name)
             try:
@@ -381,7 +392,9 @@ class SB3Trainer:
                 msg = " ".join(str(exc).split())
                 raise PolicyFileError(f"{zip_path} does not fit this trainer: {msg}") from None
             if int(model.num_timesteps) != meta.get("steps"):
-                raise PolicyFileError(f"{zip_path} has {model.num_timesteps} steps, its sidecar says {meta.get('steps')}")
+                raise PolicyFileError(
+                    f"{zip_path} has {model.num_timesteps} steps, its sidecar says {meta.get('steps')}"
+                )
             rng = _get_rng()  # SB3 reseeded the generators from the model's seed
         finally:
             _set_rng(caller)

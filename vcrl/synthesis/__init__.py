@@ -1,6 +1,6 @@
 """Decomposition of the task specification into subtask requirements, and its refinement.
 
-`decompose(spec_or_hlm, solver="exact")` solves (10)-(14) when every
+`decompose(spec_or_hlm, task, solver="exact")` solves (10)-(14) when every
 estimate is zero and the refinement (15)-(17) otherwise: the two are one
 program, with hard lower bounds p_c >= estimate and hard upper bounds
 p_c <= estimate for converged subsystems.
@@ -9,6 +9,7 @@ p_c <= estimate for converged subsystems.
 from __future__ import annotations
 
 from vcrl.hlm.model import HLM, build_hlm
+from vcrl.properties import Reach
 from vcrl.spec import Spec
 from vcrl.synthesis.exact import ExactSolver, allocate
 from vcrl.synthesis.gurobi import GurobiSolver
@@ -26,10 +27,12 @@ def make_solver(name: str, **options):
         raise ValueError(f"unknown solver '{name}': choose one of {', '.join(SOLVERS)}") from None
 
 
-def decompose(model: Spec | HLM, solver: str = "exact", **options) -> Decomposition:
-    """Minimal subtask requirements p_c such that some meta-policy reaches the goal w.p. >= 1 - delta."""
+def decompose(model: Spec | HLM, task: Reach, solver: str = "exact", **options) -> Decomposition:
+    """Minimal subtask requirements p_c such that some meta-policy satisfies `task` on the HLM of `model`."""
+    if not isinstance(task, Reach):
+        raise TypeError(f"the task property must be a vcrl.properties.Reach, got {type(task).__name__}")
     hlm = model if isinstance(model, HLM) else build_hlm(model)
-    return make_solver(solver, **options).solve(hlm)
+    return make_solver(solver, **options).solve(hlm, task)
 
 
 __all__ = [
@@ -37,6 +40,7 @@ __all__ = [
     "ExactSolver",
     "GurobiSolver",
     "Infeasibility",
+    "Reach",
     "Route",
     "SOLVERS",
     "ScipSolver",

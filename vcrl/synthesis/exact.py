@@ -20,21 +20,25 @@ Why it is exact (the argument, proved in docs/exact-decomposition.md):
    and h_P(lambda) <= OPT(P).  g_c >= 0, so min_P h_P(lambda) is a shortest path
    (Dijkstra), and it lower-bounds the optimum.  We maximise this bound over
    lambda by bisection on its supergradient, keep every path met as a primal
-   candidate, and close any remaining duality gap by enumerating simple paths
-   in increasing h_P(lambda*) (Yen's algorithm, via networkx) until the next
-   bound reaches the best candidate (Handler and Zang's method for constrained
-   shortest paths).  The result is optimal up to `tol`.
+   candidate, and close any remaining duality gap by a best-first search over
+   simple paths, bounding each partial path by max_k h(lambda_k) on a grid of
+   multipliers, until the smallest open bound reaches the best candidate (in
+   the spirit of Handler and Zang's method for constrained shortest paths).
+   The result is optimal up to `tol` when `proven`; a search cut short by
+   `max_expansions` returns its best candidate with status "feasible".
 """
 
 from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 
 from vcrl.hlm.model import HLM
 from vcrl.hlm.planning import ShortestPathGraph, max_reach
+from vcrl.properties import Reach
 from vcrl.synthesis.result import Decomposition, Infeasibility, Route
 
 PROB_TOL = 1e-12  # slack when comparing reach probabilities
@@ -139,7 +143,7 @@ class ExactSolver:
         self.max_bisections = max_bisections
         self.max_expansions = max_expansions
 
-    def _branch_and_bound(self, hlm, graph, lower, upper, log_target, lam_star, best, consider) -> int:
+    def _branch_and_bound(self, hlm, graph, lower, upper, log_target, lam_star, best, consider) -> tuple[int, bool]:
         """Close the duality gap: best-first search over simple paths from the initial class.
 
         A partial path Q ending in class s is bounded, for every lambda_k on a
@@ -147,12 +151,17 @@ class ExactSolver:
         d_k(s), where d_k(s) is the shortest Lagrangian distance from s to the
         goal; every completion of Q costs at least the largest of these bounds.
         The search stops when the smallest open bound reaches the best path found.
-        Returns the number of expanded partial paths.
+        Returns the number of expanded partial paths and whether the search
+        closed the gap (False when `max_expansions` cut it short).
         """
         import heapq
 
         # dense near lambda*, where the near-optimal paths' own multipliers lie, plus a coarse sweep of (0, 1]
-        lams = np.unique(np.concatenate([lam_star * np.exp(np.r_[np.linspace(-1.0, 1.0, 13), -3, -2, 2, 3]), np.linspace(0.1, 1.0, 6)]))
+        lams = np.unique(
+            np.concatenate(
+                [lam_star * np.exp(np.r_[np.linspace(-1.0, 1.0, 13), -3, -2, 2, 3]), np.linspace(0.1, 1.0, 6)]
+            )
+        )
         weights = np.stack([lagrangian_weights(lam, lower, upper)[0] for lam in lams])  # (K, n_subsystems)
         to_goal = np.stack([graph.query(w, reverse=True)[0] for w in weights])  # (K, n_states)
         base = lams * log_target
@@ -160,14 +169,18 @@ class ExactSolver:
         succ = hlm.succ
         g0 = np.zeros(len(lams))
         start = hlm.initial
-        heap = [(float(np.max(base + to_goal[:, start])), 0, start, g0, 1 << start, None)]
+        heap: list[tuple[float, int, int, np.ndarray, int, Any]] = [
+            (float(np.max(base + to_goal[:, start])), 0, start, g0, 1 << start, None)
+        ]
         counter, expanded = 1, 0
         while heap:
             bound, _, s, g_acc, visited, trail = heapq.heappop(heap)
-            if bound >= best[0] - self.tol or expanded >= self.max_expansions:
-                break
+            if bound >= best[0] - self.tol:
+                return expanded, True
+            if expanded >= self.max_expansions:
+                return expanded, False  # cut short: a cheaper path may remain unexplored
             if s == hlm.goal:
-                ks = []
+                ks: list[int] = []
                 while trail is not None:
                     k, trail = trail
                     ks.append(k)
@@ -184,15 +197,17 @@ class ExactSolver:
                 t = int(nxt[j])
                 if visited >> t & 1:
                     continue  # simple paths only
-                heapq.heappush(heap, (float(bounds[j]), counter, t, g_new[:, j], visited | (1 << t), (int(acts[j]), trail)))
+                heapq.heappush(
+                    heap, (float(bounds[j]), counter, t, g_new[:, j], visited | (1 << t), (int(acts[j]), trail))
+                )
                 counter += 1
-        return expanded
+        return expanded, True
 
-    def solve(self, hlm: HLM) -> Decomposition:
+    def solve(self, hlm: HLM, task: Reach) -> Decomposition:
         t0 = time.perf_counter()
         names = hlm.names
         lower, upper = hlm.lower, hlm.upper
-        required = 1.0 - hlm.spec.task.delta
+        required = task.threshold
         log_target = math.log(required) if required > 0 else -math.inf
         graph = ShortestPathGraph(hlm)
         predicted = max_reach(hlm, lower, graph)
@@ -273,14 +288,14 @@ class ExactSolver:
             else:
                 lo = mid
 
-        expanded = 0
-        if best[0] - lower_bound > self.tol and lam_best is not None:
-            expanded = self._branch_and_bound(hlm, graph, lower, upper, log_target, lam_best, best, consider)
+        expanded, proven = 0, best[0] - lower_bound <= self.tol
+        if not proven and lam_best is not None:
+            expanded, proven = self._branch_and_bound(hlm, graph, lower, upper, log_target, lam_best, best, consider)
         cost, ks, p_path = best
         p = lower.copy()
         p[ks] = p_path
         return done(
-            "optimal",
+            "optimal" if proven else "feasible",
             p,
             ks,
             float(cost),
@@ -288,5 +303,5 @@ class ExactSolver:
             dual_gap=max(0.0, best[0] - lower_bound),
             expanded=expanded,
             candidate_paths=len(seen),
-            proven=expanded <= self.max_expansions,
+            proven=proven,
         )

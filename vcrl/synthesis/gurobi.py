@@ -11,6 +11,7 @@ import time
 import numpy as np
 
 from vcrl.hlm.model import HLM
+from vcrl.properties import Reach
 from vcrl.synthesis.program import bilinear_program, result_from_solution
 from vcrl.synthesis.result import Decomposition
 
@@ -32,13 +33,13 @@ class GurobiSolver:
         self.time_limit = time_limit
         self.gap = gap
 
-    def solve(self, hlm: HLM) -> Decomposition:
+    def solve(self, hlm: HLM, task: Reach) -> Decomposition:
         try:
             import gurobipy as gp
         except ImportError:
             raise RuntimeError("the gurobi solver needs gurobipy: pip install 'vcrl[gurobi]'") from None
         t0 = time.perf_counter()
-        prog = bilinear_program(hlm)
+        prog = bilinear_program(hlm, task)
         env = gp.Env(params={"OutputFlag": 0})
         with env, gp.Model("vcrl-decomposition", env=env) as m:
             m.Params.NonConvex = 2
@@ -51,7 +52,9 @@ class GurobiSolver:
             for s, outs in prog.outflow.items():  # eq. (11)
                 inflow = gp.quicksum(x[j] * p[prog.pairs[j][1]] for j in prog.inflow.get(s, ()))
                 m.addConstr(gp.quicksum(x[j] for j in outs) == (1.0 if s == prog.initial else 0.0) + inflow)
-            m.addConstr(gp.quicksum(x[j] * p[prog.pairs[j][1]] for j in prog.inflow.get(prog.goal, ())) >= prog.required)
+            m.addConstr(
+                gp.quicksum(x[j] * p[prog.pairs[j][1]] for j in prog.inflow.get(prog.goal, ())) >= prog.required
+            )
             m.setObjective(p.sum() - float(prog.lower.sum()), gp.GRB.MINIMIZE)
             m.optimize()
             if m.Status == gp.GRB.INFEASIBLE:

@@ -18,6 +18,7 @@ import numpy as np
 
 from vcrl.hlm.model import HLM
 from vcrl.hlm.planning import max_reach
+from vcrl.properties import Reach
 from vcrl.synthesis.result import Decomposition
 
 
@@ -33,7 +34,7 @@ class BilinearProgram:
     required: float
 
 
-def bilinear_program(hlm: HLM) -> BilinearProgram:
+def bilinear_program(hlm: HLM, task: Reach) -> BilinearProgram:
     pairs = tuple((s, k) for s, k, _ in hlm.edges())
     outflow: dict[int, list[int]] = {}
     inflow: dict[int, list[int]] = {}
@@ -48,7 +49,7 @@ def bilinear_program(hlm: HLM) -> BilinearProgram:
         goal=hlm.goal,
         lower=hlm.lower,
         upper=hlm.upper,
-        required=1.0 - hlm.spec.task.delta,
+        required=task.threshold,
     )
 
 
@@ -83,9 +84,20 @@ def result_from_solution(
     if status != "optimal":
         reason = explain_infeasible(hlm, hlm.upper, prog.required)
         return Decomposition(
-            "infeasible", None, None, reason.routes[0].path if reason.routes else (), None, predicted,
-            prog.required, solver, time.perf_counter() - t0, reason, stats,
+            "infeasible",
+            None,
+            None,
+            reason.routes[0].path if reason.routes else (),
+            None,
+            predicted,
+            prog.required,
+            solver,
+            time.perf_counter() - t0,
+            reason,
+            stats,
         )
+    if p is None or x is None:
+        raise ValueError("an optimal solution needs its p and x values")
     ks = path_from_occupancy(hlm, prog, x)
     p = np.clip(p, prog.lower, prog.upper)
     return Decomposition(

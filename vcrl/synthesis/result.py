@@ -43,7 +43,7 @@ class Decomposition:
     `predicted_success` is the maximal reach probability with p = estimates.
     """
 
-    status: str  # "optimal" or "infeasible"
+    status: str  # "optimal" (proven), "feasible" (a valid decomposition whose optimality is not proven) or "infeasible"
     objective: float | None
     requirements: dict[str, float] | None
     path: tuple[str, ...]
@@ -57,11 +57,17 @@ class Decomposition:
 
     @property
     def feasible(self) -> bool:
-        return self.status == "optimal"
+        return self.status in ("optimal", "feasible")
+
+    @property
+    def proven(self) -> bool:
+        """True when the requirements are proven optimal (or infeasibility proven), not only found."""
+        return self.status != "feasible"
 
     def to_dict(self) -> dict:
         out = {
             "status": self.status,
+            "proven": self.proven,
             "objective": self.objective,
             "requirements": self.requirements,
             "path": list(self.path),

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
 from vcrl.hlm.model import HLM
+from vcrl.properties import Reach
 from vcrl.synthesis.program import bilinear_program, result_from_solution
 from vcrl.synthesis.result import Decomposition
 
@@ -21,18 +23,21 @@ class ScipSolver:
         self.gap = gap
         self.feastol = feastol
 
-    def solve(self, hlm: HLM) -> Decomposition:
+    def solve(self, hlm: HLM, task: Reach) -> Decomposition:
         from pyscipopt import Model, quicksum
 
         t0 = time.perf_counter()
-        prog = bilinear_program(hlm)
+        prog = bilinear_program(hlm, task)
         m = Model("vcrl-decomposition")
         m.hideOutput()
         m.setParam("limits/gap", self.gap)
         m.setParam("numerics/feastol", self.feastol)
         if self.time_limit is not None:
             m.setParam("limits/time", float(self.time_limit))
-        p = [m.addVar(f"p_{n}", lb=float(lo), ub=float(hi)) for n, lo, hi in zip(hlm.names, prog.lower, prog.upper, strict=True)]
+        p = [
+            m.addVar(f"p_{n}", lb=float(lo), ub=float(hi))
+            for n, lo, hi in zip(hlm.names, prog.lower, prog.upper, strict=True)
+        ]
         # x <= 1 loses nothing (an optimal meta-policy follows a simple path, so it runs each
         # (class, subsystem) pair at most once) and stops SCIP from exploiting its feasibility
         # tolerance: with p_c = 1 on a self-loop an unbounded x(s, c) ~ 1e9 times a bound
@@ -47,7 +52,7 @@ class ScipSolver:
         m.setObjective(quicksum(p) - float(prog.lower.sum()), "minimize")  # eq. (15)
         m.optimize()
         status = m.getStatus()
-        stats = {"scip_status": status, "nodes": m.getNNodes()}
+        stats: dict[str, Any] = {"scip_status": status, "nodes": m.getNNodes()}
         if status == "infeasible":
             return result_from_solution(hlm, prog, self.name, t0, "infeasible", **stats)
         if status != "optimal":

@@ -40,7 +40,11 @@ def clopper_pearson_lower(successes, trials, confidence: float):
 def clopper_pearson_upper(successes, trials, confidence: float):
     """One-sided upper bound U with P(p <= U) >= confidence."""
     k, n = np.asarray(successes), np.asarray(trials)
-    return 1.0 - np.asarray(clopper_pearson_lower(n - k, n, confidence)) if np.ndim(k) else 1.0 - clopper_pearson_lower(n - k, n, confidence)
+    return (
+        1.0 - np.asarray(clopper_pearson_lower(n - k, n, confidence))
+        if np.ndim(k)
+        else 1.0 - clopper_pearson_lower(n - k, n, confidence)
+    )
 
 
 def subsystem_confidence(task_confidence: float, n_subsystems: int) -> float:

@@ -1,21 +1,78 @@
-"""Monte Carlo rollouts of the composed system over a tabular MDP (the empirical curve of Figure 4).
+"""Monte Carlo rollouts over a tabular MDP: one subsystem from its entry states, or the composed system.
 
-Semantics are those of `vcrl.verify.exact.composite_success`: at a decision
-state the meta-policy picks a subsystem from the state's HLM class; the
-subsystem's policy runs until it first reaches its exit set (a new decision,
-or success if that set is F_targ), enters an absorbing (lava) state or uses up
-its horizon (both failures).  All rollouts advance together, vectorised.
+Semantics are those of the exact computations (`vcrl.verify.subtask`,
+`vcrl.verify.composite`): a subsystem's policy runs until it first reaches its
+exit set (success, or for the composition a new decision, or success if that
+set is F_targ), enters an absorbing (lava) state or uses up its horizon (both
+failures); at a decision state the meta-policy picks a subsystem from the
+state's HLM class. Runs advance in lockstep, vectorised (all runs of the
+composition; the runs from one start state of a subsystem); actions and
+outcomes are drawn by `vcrl.verify.sampling.sample_categorical`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping, Sequence
 
 import numpy as np
 
 from vcrl.hlm.model import HLM
 from vcrl.hlm.planning import MetaPolicy
 from vcrl.mdp import TabularMDP
+from vcrl.spec import State
+from vcrl.verify.sampling import sample_categorical
+from vcrl.verify.subtask import _exit_mask
+
+
+def _start_index(mdp: TabularMDP, state) -> int:
+    """MDP index of a start state; an array or list row (x, y, d) stands for the tuple state."""
+    if isinstance(state, (np.ndarray, list)):
+        state = tuple(int(v) for v in state)
+    return mdp.index[state]
+
+
+def simulate_subtask(
+    mdp: TabularMDP,
+    table: np.ndarray,
+    starts: Sequence[State] | np.ndarray,
+    exit_states: Collection[State],
+    horizon: int,
+    n_per_start: int,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, int]:
+    """`n_per_start` runs of a subsystem's (S, A) policy table from each start state: (successes per start, env steps).
+
+    A run succeeds when it first enters the exit set (lava excluded) within
+    `horizon` steps, at once if it starts there; lava and timeouts fail.
+    `starts` lists MDP states, or is an integer array of state rows such as
+    (x, y, d). Start states are run one after another, each batch of runs in
+    lockstep: every step draws the active runs' actions, then their outcomes.
+    """
+    table = np.asarray(table)
+    if table.shape != (mdp.n_states, mdp.n_actions):
+        raise ValueError(f"a policy table must have shape ({mdp.n_states}, {mdp.n_actions}), got {table.shape}")
+    exit_mask = _exit_mask(mdp, exit_states)
+    action_cdf = np.cumsum(table, axis=1)
+    outcome_cdf = np.cumsum(mdp.probs, axis=2)
+    succ = np.zeros(len(starts), np.int64)
+    steps = 0
+    for i, row in enumerate(starts):
+        s = np.full(n_per_start, _start_index(mdp, row))
+        alive = ~exit_mask[s] & ~mdp.absorbing[s]
+        won = exit_mask[s].copy()
+        for _ in range(horizon):
+            idx = np.flatnonzero(alive)
+            if len(idx) == 0:
+                break
+            a = sample_categorical(rng, action_cdf[s[idx]])
+            o = sample_categorical(rng, outcome_cdf[s[idx], a])
+            s[idx] = mdp.next_states[s[idx], a, o]
+            steps += len(idx)
+            hit = exit_mask[s[idx]]
+            won[idx[hit]] = True
+            alive[idx[hit | mdp.absorbing[s[idx]]]] = False
+        succ[i] = int(won.sum())
+    return succ, steps
 
 
 def simulate_composite(
@@ -84,15 +141,15 @@ def simulate_composite(
         idx = np.flatnonzero(status == 0)
         if len(idx) == 0:
             break
-        k, s = active[idx], state[idx]
-        a = (rng.random(len(idx))[:, None] >= pi_cdf[k, s]).sum(axis=1).clip(0, mdp.n_actions - 1)
-        o = (rng.random(len(idx))[:, None] >= outcome_cdf[s, a]).sum(axis=1).clip(0, mdp.probs.shape[2] - 1)
-        state[idx] = mdp.next_states[s, a, o]
+        run, at = active[idx], state[idx]
+        a = sample_categorical(rng, pi_cdf[run, at])
+        o = sample_categorical(rng, outcome_cdf[at, a])
+        state[idx] = mdp.next_states[at, a, o]
         left[idx] -= 1
         steps += len(idx)
         lava = mdp.absorbing[state[idx]]
         status[idx[lava]] = 2
-        reached = ~lava & exit_mask[k, state[idx]]
+        reached = ~lava & exit_mask[run, state[idx]]
         timeout = ~lava & ~reached & (left[idx] <= 0)
         status[idx[timeout]] = 2
         if reached.any():

@@ -28,8 +28,9 @@ def softmax_policies(logits: np.ndarray, temperature: float | np.ndarray = 1.0) 
     return z / z.sum(axis=-1, keepdims=True)
 
 
-def reach_q_values(mdp: TabularMDP, exit: Collection[State], discount: float = 0.9,
-                   iterations: int = 200) -> np.ndarray:
+def reach_q_values(
+    mdp: TabularMDP, exit: Collection[State], discount: float = 0.9, iterations: int = 200
+) -> np.ndarray:
     """Q(s, a) of the discounted objective E[discount^(steps to reach exit)], lava worth 0: shape (S, A).
 
     Unlike undiscounted reach probabilities, which are near 1 almost

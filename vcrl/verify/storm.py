@@ -2,7 +2,7 @@
 
 Storm solves P=? [F "goal"] on the explicit chain with its own graph
 precomputations and a sound iterative method, independently of the
-exit-distribution route of `vcrl.verify.exact`; agreement to 1e-9 is the
+exit-distribution route of `vcrl.verify.composite`; agreement to 1e-9 is the
 cross-check issue 3 asks for.
 """
 
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vcrl.verify.exact import InducedDTMC
+from vcrl.verify.dtmc import InducedDTMC
 
 
 def to_stormpy(dtmc: InducedDTMC):

@@ -9,20 +9,17 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 from pathlib import Path
 
-import yaml
-
+from vcrl import yamlio
 from vcrl.atomic import write_atomic
+from vcrl.rundir import RunDir
 
 
 def _load(run: Path) -> tuple[dict, list[dict], dict]:
-    config = yaml.safe_load((run / "config.yaml").read_text())
-    lines = (run / "iterations.jsonl").read_text().splitlines() if (run / "iterations.jsonl").exists() else []
-    history = [json.loads(x) for x in lines if x.strip()]
-    summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
-    return config, history, summary
+    """The run's records, each checked for its schema version (RunDirError otherwise)."""
+    rundir = RunDir.open(run)
+    return rundir.config(), rundir.iterations(), rundir.summary() or {}
 
 
 def _save(fig, plots: Path, name: str) -> Path:
@@ -45,7 +42,13 @@ def plot_success(history: list[dict], delta: float, plots: Path) -> Path:
     emp = [h["empirical_success"] for h in history]
     ax.plot(steps, [e["mean"] for e in emp], color="black", label="empirical (rollouts)")
     ax.fill_between(steps, [e["lower"] for e in emp], [e["upper"] for e in emp], color="black", alpha=0.15)
-    ax.plot(steps, [h["predicted_success"] for h in history], color="tab:blue", ls=":", label="HLM predicted (point estimates)")
+    ax.plot(
+        steps,
+        [h["predicted_success"] for h in history],
+        color="tab:blue",
+        ls=":",
+        label="HLM predicted (point estimates)",
+    )
     ax.plot(steps, [h["guaranteed_success"] for h in history], color="tab:green", label="guaranteed (Theorem 1)")
     if any(h.get("exact_success") is not None for h in history):
         ax.plot(steps, [h.get("exact_success") for h in history], color="tab:purple", ls="-.", label="exact composite")
@@ -100,10 +103,16 @@ def plot_route(config: dict, route: list[str], plots: Path) -> Path | None:
     from vcrl.envs.layout import layout_from_dict
 
     try:
-        lay = layout_from_dict(yaml.safe_load(config["layout"]["text"]), source=config["layout"]["source"])
+        lay = layout_from_dict(yamlio.load(config["layout"]["text"]), source=config["layout"]["source"])
     except Exception:  # a report should not fail on a layout it cannot draw
         return None
-    colours = {"#": (0.25, 0.25, 0.25), "L": (1.0, 0.55, 0.1), "G": (0.3, 0.8, 0.3), "S": (0.6, 0.8, 1.0), "D": (0.85, 0.75, 0.55)}
+    colours = {
+        "#": (0.25, 0.25, 0.25),
+        "L": (1.0, 0.55, 0.1),
+        "G": (0.3, 0.8, 0.3),
+        "S": (0.6, 0.8, 1.0),
+        "D": (0.85, 0.75, 0.55),
+    }
     img = np.ones((lay.height, lay.width, 3))
     for y, row in enumerate(lay.rows):
         for x, ch in enumerate(row):
@@ -112,7 +121,7 @@ def plot_route(config: dict, route: list[str], plots: Path) -> Path | None:
     ax.imshow(img, interpolation="nearest")
     for k, name in enumerate(route):
         c = lay.subsystem(name)
-        (x0, y0, _), = [next(iter(sorted(c.entry)))]
+        ((x0, y0, _),) = [next(iter(sorted(c.entry)))]
         xs = [s[0] for s in c.exit]
         ys = [s[1] for s in c.exit]
         x1, y1 = float(np.mean(xs)), float(np.mean(ys))
@@ -131,7 +140,7 @@ def plot_views(config: dict, route: list[str], plots: Path) -> Path | None:
     if (config.get("env") or {}).get("observation") != "pixels":
         return None
     try:
-        from vcrl.envs.pixels import route_views
+        from vcrl.report.views import route_views
 
         return route_views(config, route, plots / "views.png")
     except Exception:  # a report should not fail on views it cannot render
@@ -182,8 +191,16 @@ def write_report(run_dir: str | Path) -> Path:
     subs = summary.get("subsystems", {})
     t_sub = _table(
         [
-            [n, _fmt(s.get("requirement")), _fmt(s.get("lower_bound")), _fmt(s.get("estimate")), _fmt(s.get("optimal")),
-             _fmt(s.get("optimality_ratio")), f"{s.get('steps', 0):,}", "yes" if s.get("capped") else ""]
+            [
+                n,
+                _fmt(s.get("requirement")),
+                _fmt(s.get("lower_bound")),
+                _fmt(s.get("estimate")),
+                _fmt(s.get("optimal")),
+                _fmt(s.get("optimality_ratio")),
+                f"{s.get('steps', 0):,}",
+                "yes" if s.get("capped") else "",
+            ]
             for n, s in subs.items()
         ],
         ["subsystem", "requirement", "certified", "point estimate", "best possible σ*", "σ / σ*", "steps", "capped"],
@@ -196,7 +213,10 @@ def write_report(run_dir: str | Path) -> Path:
             ["guaranteed success (Theorem 1)", _fmt(summary.get("guaranteed_success"))],
             ["predicted success (point estimates)", _fmt(summary.get("predicted_success"))],
             ["exact composite success", _fmt(summary.get("exact_success"))],
-            ["empirical success", f"{_fmt(emp.get('mean'))} [{_fmt(emp.get('lower'))}, {_fmt(emp.get('upper'))}], {emp.get('rollouts', 0)} rollouts"],
+            [
+                "empirical success",
+                f"{_fmt(emp.get('mean'))} [{_fmt(emp.get('lower'))}, {_fmt(emp.get('upper'))}], {emp.get('rollouts', 0)} rollouts",
+            ],
             ["required", _fmt(1 - delta)],
             ["iterations", summary.get("iterations")],
             ["training steps", f"{summary.get('total_steps', 0):,}"],
@@ -210,11 +230,11 @@ def write_report(run_dir: str | Path) -> Path:
         ["quantity", "value"],
     )
     page = f"""<!doctype html>
-<html><head><meta charset="utf-8"><title>vcrl run: {html.escape(config['layout']['name'])}</title>
+<html><head><meta charset="utf-8"><title>vcrl run: {html.escape(config["layout"]["name"])}</title>
 <style>body{{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}}
 table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}
 th{{background:#f3f3f3}}td:first-child{{text-align:left}}img{{max-width:100%}}</style></head><body>
-<h1>ICRL on {html.escape(config['layout']['name'])}: {html.escape(str(summary.get('status')))}</h1>
+<h1>ICRL on {html.escape(config["layout"]["name"])}: {html.escape(str(summary.get("status")))}</h1>
 <p>Guaranteed success is the HLM's reach probability with certified subsystem success (exact infima over
 entry states where the environment is tabular); by Theorem 1 it lower-bounds the composed system's real
 success. The predicted success uses point estimates, as the paper does.</p>

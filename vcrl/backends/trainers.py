@@ -1,0 +1,266 @@
+"""The labyrinth's trainers (`vcrl.learn.TabularTrainer`): JAX PPO on the layout's JAX env, and an oracle.
+
+`PPOTrainer` trains one PPO policy per subsystem on the functional JAX
+environment of the layout (`vcrl.envs.jax_env`), with the network input
+chosen by `observation`; its policy table applies the network to every
+tabular state's input.  `OracleTrainer` (`--trainer optimal`) charges the
+steps it is asked for and returns a deterministic policy greedy in the
+finite-horizon value iteration of the tabular model (`vcrl.verify`).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+from dataclasses import asdict, dataclass
+from functools import cached_property, lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vcrl.envs.layout import Layout
+from vcrl.learn import OnUpdate
+from vcrl.learn.io import load_policy, save_policy
+from vcrl.mdp import TabularMDP
+from vcrl.spec import Spec
+from vcrl.verify import greedy_optimal_table
+from vcrl.verify.montecarlo import simulate_subtask
+
+# Fully observable network inputs: the one-hot of the tabular state (what SB3 feeds an MLP for a
+# Discrete observation space), or one-hot x, y and d concatenated.  With the factored "xyd" input
+# PPO plateaus on c1 at ~0.95 exact success; with "index" it reaches 1.0 within 50k steps (both
+# measured with SB3's value-head gain 1.0, before vcrl's default became 0.0).
+# "pixels": the agent's egocentric RGB view rendered by MiniGrid (vcrl.envs.pixels; the paper's Section 6.2),
+# looked up per state, with the Nature CNN; the policy table applies the CNN to every state's image.
+OBSERVATIONS = ("index", "xyd", "pixels")
+
+
+def uniform_table(mdp: TabularMDP) -> np.ndarray:
+    """The untrained policy: every action equally likely in every state."""
+    return np.full((mdp.n_states, mdp.n_actions), 1.0 / mdp.n_actions)
+
+
+def _table_rollouts(
+    mdp: TabularMDP,
+    spec: Spec,
+    name: str,
+    table: np.ndarray,
+    starts: np.ndarray,
+    n_per_start: int,
+    horizon: int,
+    seed: int,
+) -> tuple[np.ndarray, int]:
+    c = spec.subsystem(name)
+    return simulate_subtask(mdp, table, starts, c.exit, horizon, n_per_start, np.random.default_rng(seed))
+
+
+# -- the oracle ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class OracleState:
+    """The `optimal` trainer's policy: a deterministic table, and the steps it was charged."""
+
+    table: np.ndarray
+    steps: int
+
+
+class OracleTrainer:
+    """Value iteration instead of learning: the stationary policy greedy with T_c steps to go.
+
+    sigma* itself needs a policy that depends on the steps left; a stationary
+    policy cannot always match it (c4: 0.9755 against 0.9877).
+    """
+
+    name = "optimal"
+
+    def __init__(self, mdp: TabularMDP, spec: Spec):
+        self.mdp, self.spec = mdp, spec
+
+    def train(
+        self, subsystem: str, state: OracleState | None, n_steps: int, seed: int, on_update: OnUpdate | None = None
+    ) -> OracleState:
+        if state is None:
+            c = self.spec.subsystem(subsystem)
+            return OracleState(greedy_optimal_table(self.mdp, c.exit, c.horizon), int(n_steps))
+        return OracleState(state.table, state.steps + int(n_steps))
+
+    def steps(self, state: OracleState) -> int:
+        return int(state.steps)
+
+    def table(self, subsystem: str, state: OracleState) -> np.ndarray:
+        return state.table
+
+    def rollouts(
+        self, subsystem: str, state: OracleState, starts: np.ndarray, n_per_start: int, horizon: int, seed: int
+    ) -> tuple[np.ndarray, int]:
+        return _table_rollouts(self.mdp, self.spec, subsystem, state.table, starts, n_per_start, horizon, seed)
+
+    def save(self, subsystem: str, state: OracleState, path: Path, header: dict, extra: dict) -> None:
+        save_policy(
+            path,
+            {"table": state.table},
+            subsystem=header,
+            steps=state.steps,
+            algorithm=self.name,
+            config={},
+            extra=extra,
+        )
+
+    def load(self, subsystem: str, path: Path) -> OracleState:
+        template = {"table": np.zeros((self.mdp.n_states, self.mdp.n_actions))}
+        tree, meta = load_policy(path, template)
+        return OracleState(np.asarray(tree["table"]), int(meta["steps"]))
+
+    def config(self) -> dict:
+        return {}
+
+
+# -- PPO on the JAX environment --------------------------------------------------------------------
+
+
+class PPOTrainer:
+    """vcrl's JAX PPO (`vcrl.learn.ppo`) on the layout's JAX environment, one policy per subsystem."""
+
+    name = "ppo"
+
+    def __init__(
+        self, layout: Layout, mdp: TabularMDP, ppo: dict, observation: str = "index", pixel_config: Any = None
+    ):
+        self.layout, self.mdp, self.ppo = layout, mdp, dict(ppo)
+        self.observation = observation
+        self.pixel_config = pixel_config
+
+    @cached_property
+    def algo(self):
+        import jax.numpy as jnp
+
+        from vcrl.envs import jax_env as je
+        from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig
+
+        if self.observation == "pixels":
+            return PPO(pixel_functional_env(), PPOConfig(**self.ppo))
+        index = self.observation == "index"
+        env = FunctionalEnv(
+            je.reset,
+            je.step,
+            je.state_index if index else je.onehot,
+            lambda row, p: je.EnvState(row[0], row[1], row[2], jnp.zeros((), jnp.int32)),
+            n_actions=3,
+            n_categories=self.mdp.n_states if index else 0,
+        )
+        return PPO(env, PPOConfig(**self.ppo))
+
+    @cached_property
+    def env_params(self) -> dict[str, Any]:
+        from vcrl.envs import jax_env as je
+
+        if self.observation == "pixels":
+            from vcrl.envs.pixels import PixelParams
+
+            images = self.features  # one table, shared by every subsystem
+            return {c.name: PixelParams(je.make_params(self.layout, c.name), images) for c in self.layout.subsystems}
+        return {c.name: je.make_params(self.layout, c.name) for c in self.layout.subsystems}
+
+    @cached_property
+    def features(self):
+        """Network inputs of every tabular state, for turning a network into a policy table."""
+        import jax.numpy as jnp
+
+        from vcrl.envs import jax_env as je
+
+        if self.observation == "index":
+            return jnp.arange(self.mdp.n_states, dtype=jnp.int32)
+        if self.observation == "pixels":  # every state's egocentric image, rendered by MiniGrid
+            from vcrl.envs.pixels import pixel_table
+
+            return jnp.asarray(pixel_table(self.layout, self.pixel_config))
+        st = np.asarray(self.mdp.states, dtype=np.int32)
+        p = next(iter(self.env_params.values()))
+        return je.onehot(je.EnvState(*(jnp.asarray(st[:, i]) for i in range(3)), jnp.zeros(len(st), jnp.int32)), p)
+
+    def config(self) -> dict:
+        from vcrl.learn.ppo import PPOConfig
+
+        return asdict(PPOConfig(**self.ppo))
+
+    def train(self, subsystem: str, state, n_steps: int, seed: int, on_update: OnUpdate | None = None):
+        import jax
+
+        params = self.env_params[subsystem]
+        if state is None:
+            state = self.algo.init(params, seed)
+        updates: list = []
+        state = self.algo.train(state, params, n_steps, lambda i, n, st, metrics: updates.append(metrics))
+        # JAX dispatches asynchronously: wait, so that the loop's train time (steps/s) is the real one;
+        # the diagnostics are fetched once, after the last update, so the updates still pipeline
+        state = jax.block_until_ready(state)
+        if on_update is not None:
+            for metrics in jax.device_get(updates):
+                on_update({k: float(v) for k, v in metrics.items()})
+        return state
+
+    def steps(self, state) -> int:
+        return int(state.steps)
+
+    def table(self, subsystem: str, state) -> np.ndarray:
+        if self.observation == "pixels":  # the CNN on every state's image, in fixed-size batches
+            return batched_action_probs(self.algo, state.params, self.features)
+        return self.algo.action_probs(state.params, self.features)
+
+    def rollouts(
+        self, subsystem: str, state, starts: np.ndarray, n_per_start: int, horizon: int, seed: int
+    ) -> tuple[np.ndarray, int]:
+        from vcrl.learn.rollout import rollout_counts
+
+        return rollout_counts(self.algo, state.params, self.env_params[subsystem], starts, n_per_start, horizon, seed)
+
+    def save(self, subsystem: str, state, path: Path, header: dict, extra: dict) -> None:
+        save_policy(
+            path,
+            state,
+            subsystem=header,
+            steps=int(state.steps),
+            algorithm=self.name,
+            config=self.config(),
+            extra=extra,
+        )
+
+    def load(self, subsystem: str, path: Path):
+        state, _ = load_policy(path, self.algo.init(self.env_params[subsystem], 0))
+        return state
+
+
+# -- PPO on egocentric images --------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=1)
+def pixel_functional_env():
+    """The `FunctionalEnv` for vcrl's PPO: image features by table lookup (one object, so compiles are shared)."""
+    from vcrl.envs.pixels import observe_pixels, pixel_reset, pixel_start, pixel_step
+    from vcrl.learn.ppo import FunctionalEnv
+
+    return FunctionalEnv(pixel_reset, pixel_step, observe_pixels, pixel_start, n_actions=3)
+
+
+def batched_action_probs(algo, params, images, batch: int = 128) -> np.ndarray:
+    """`algo.action_probs` over many images in fixed-size batches (the last one padded: one compile, bounded memory).
+
+    Row i is pi(. | images[i]): with the image table this is the vision
+    policy as a table over tabular states, the input of exact verification.
+    """
+    import jax.numpy as jnp
+
+    images = jnp.asarray(images)
+    n = images.shape[0]
+    out = []
+    for i in range(0, n, batch):
+        chunk = images[i : i + batch]
+        k = chunk.shape[0]
+        if k < batch:
+            chunk = jnp.concatenate([chunk, jnp.zeros((batch - k, *chunk.shape[1:]), chunk.dtype)])
+        out.append(algo.action_probs(params, chunk)[:k])
+    return np.concatenate(out) if out else np.zeros((0, algo.env.n_actions))

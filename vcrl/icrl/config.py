@@ -1,0 +1,55 @@
+"""ICRL's loop parameters (defaults: the paper's)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from vcrl.fields import from_mapping
+from vcrl.synthesis import SOLVERS
+
+
+@dataclass(frozen=True)
+class ICRLConfig:
+    """Loop parameters; defaults are the paper's (N_train 50k, N_max 500k, delta from the task: 0.05)."""
+
+    n_train: int = 50_000
+    n_max: int = 500_000
+    budget: int | None = None  # global training steps; None means 12 * n_max
+    delta: float | None = None  # None: the task's delta
+    rollouts: int = 300  # composite evaluation per iteration
+    estimate_rollouts: int = 300  # per subsystem estimate
+    confidence: float = 0.95  # task-level confidence of rollout bounds (split by a union bound)
+    estimator: str = "exact"  # "exact" (tabular) or "rollouts" (Clopper-Pearson)
+    capability_bounds: bool = True  # hard caps inf sigma*_c where the backend knows them
+    solver: str = "exact"
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("n_train", "n_max", "rollouts", "estimate_rollouts"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.budget is not None and (
+            isinstance(self.budget, bool) or not isinstance(self.budget, int) or self.budget <= 0
+        ):
+            raise ValueError(f"budget must be a positive integer, got {self.budget!r}")
+        if self.delta is not None and not (isinstance(self.delta, int | float) and 0.0 <= self.delta <= 1.0):
+            raise ValueError(f"delta must lie in [0, 1], got {self.delta!r}")
+        if not (isinstance(self.confidence, float) and 0.0 < self.confidence < 1.0):
+            raise ValueError(f"confidence must lie in (0, 1), got {self.confidence!r}")
+        if self.estimator not in ("exact", "rollouts"):
+            raise ValueError(f"estimator must be 'exact' or 'rollouts', got {self.estimator!r}")
+        if not isinstance(self.capability_bounds, bool):
+            raise ValueError(f"capability_bounds must be true or false, got {self.capability_bounds!r}")
+        if not isinstance(self.solver, str) or self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+
+    @property
+    def total_budget(self) -> int:
+        return self.budget if self.budget is not None else 12 * self.n_max
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ICRLConfig:
+        return from_mapping(cls, data, "loop parameters")

@@ -1,0 +1,113 @@
+"""sigma*_c: the best reach probability within T_c steps that any policy attains, by value iteration.
+
+One finite-horizon value iteration serves three uses: `optimal_subtask_success`
+(sigma*_c, a hard cap on p_c that no training can beat), `optimal_q_values`
+(the Q-values with T steps to go) and `greedy_optimal_table` (the `optimal`
+trainer's deterministic stationary policy). The recursion, with exit and
+lava states held fixed (lava wins, as everywhere in this package):
+
+    V_0 = 1_F,  Q_k(s, a) = sum_s' P(s, a, s') V_{k-1}(s'),  V_k = max_a Q_k off F and lava.
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections.abc import Collection
+
+import numpy as np
+import scipy.sparse as sp
+
+from vcrl.mdp import TabularMDP
+from vcrl.spec import Spec, State, Subsystem
+from vcrl.verify.policies import reach_q_values
+from vcrl.verify.subtask import SubtaskResult, _check_horizon, _exit_mask, _state_indices, _subtask_result
+from vcrl.verify.successors import _successors
+
+_TIE = 1e-12  # greedy_optimal_table: actions this close to the best Q-value count as optimal
+
+
+_STEPS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _step_matrix(mdp: TabularMDP) -> sp.csr_matrix:
+    """P as a sparse (S * A, S) matrix over distinct successors: row s * A + a holds P(s, a, .)."""
+    cached = _STEPS.get(mdp)
+    if cached is None:
+        succ = _successors(mdp)
+        n, a, width = succ.weight.shape
+        cached = sp.csr_matrix(
+            (succ.weight.ravel(), np.repeat(succ.succ, a, axis=0).ravel(), np.arange(0, n * a * width + 1, width)),
+            shape=(n * a, n),
+        )
+        _STEPS[mdp] = cached
+    return cached
+
+
+def _backup(mdp: TabularMDP, value: np.ndarray) -> np.ndarray:
+    """Q(s, a) = sum_s' P(s, a, s') value(s'): shape (S, A)."""
+    return (_step_matrix(mdp) @ value).reshape(mdp.n_states, mdp.n_actions)
+
+
+def _optimal_values(mdp: TabularMDP, exit_mask: np.ndarray, steps: int) -> np.ndarray:
+    """V_steps of the recursion above (exit_mask already excludes lava)."""
+    free = ~exit_mask & ~mdp.absorbing
+    value = exit_mask.astype(float)
+    for _ in range(steps):
+        value = np.where(free, _backup(mdp, value).max(axis=1), value)
+    return value
+
+
+def optimal_q_values(mdp: TabularMDP, exit_states: Collection[State], horizon: int) -> np.ndarray:
+    """Q_T(s, a): the best probability of reaching the exit set within `horizon` steps after action a in s.
+
+    Shape (S, A); Q_T = backup of V_{T-1}, so max_a Q_T = sigma*_c off the exit
+    set and lava. Needs horizon >= 1.
+    """
+    horizon = _check_horizon(horizon)
+    if horizon < 1:
+        raise ValueError("Q-values need a horizon of at least 1")
+    return _backup(mdp, _optimal_values(mdp, _exit_mask(mdp, exit_states), horizon - 1))
+
+
+def greedy_optimal_table(mdp: TabularMDP, exit_states: Collection[State], horizon: int) -> np.ndarray:
+    """The deterministic stationary policy greedy in Q_T, as an (S, A) 0/1 table.
+
+    Many actions tie at success ~1 with T steps to go; among those within 1e-12
+    of the best, the one best for discounted reachability (`reach_q_values`,
+    discount 0.99, 4 T iterations) wins, else a tied policy may turn on the
+    spot forever; remaining ties go to the lowest action index. sigma*_c needs
+    a policy that depends on the steps left, so this table can fall short of it
+    (labyrinth c4: 0.9755 against 0.9877).
+    """
+    q = optimal_q_values(mdp, exit_states, horizon)
+    fast = reach_q_values(mdp, exit_states, discount=0.99, iterations=4 * horizon)
+    score = np.where(q >= q.max(axis=1, keepdims=True) - _TIE, fast, -np.inf)
+    table = np.zeros_like(q)
+    table[np.arange(len(q)), score.argmax(axis=1)] = 1.0
+    return table
+
+
+def optimal_subtask_success(
+    mdp: TabularMDP, entry: Collection[State], exit: Collection[State], horizon: int
+) -> SubtaskResult:
+    """sigma*_c(s) = max over all policies of P^s(<>_{<=T} F_c), by finite-horizon value iteration (V_T above).
+
+    For a finite-horizon reachability objective a deterministic policy that
+    depends on (state, steps left) is optimal among all history-dependent
+    ones, so V_T is the best any policy can do; its infimum over I_c is a
+    hard cap on p_c, like the refinement's UBConst (Section 5.2), that no training can beat.
+    """
+    horizon = _check_horizon(horizon)
+    entry_idx = _state_indices(mdp, entry, "entry")
+    value = _optimal_values(mdp, _exit_mask(mdp, exit), horizon)
+    return _subtask_result(mdp, entry_idx, np.clip(value, 0.0, 1.0), horizon)
+
+
+def optimal_subsystem_success(mdp: TabularMDP, subsystem: Subsystem) -> SubtaskResult:
+    """`optimal_subtask_success` for a `vcrl.spec.Subsystem`."""
+    return optimal_subtask_success(mdp, subsystem.entry, subsystem.exit, subsystem.horizon)
+
+
+def optimal_upper_bounds(mdp: TabularMDP, spec: Spec) -> dict[str, float]:
+    """inf_s sigma*_c(s) per subsystem name: hard caps for `Spec.with_estimates(upper_bounds=...)`."""
+    return {c.name: optimal_subsystem_success(mdp, c).infimum for c in spec.subsystems}
