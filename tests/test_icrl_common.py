@@ -179,6 +179,28 @@ def assert_same_run(a: Path, b: Path) -> None:
 # ---------------------------------------------------------------- invariants
 
 
+def check_attempt(a: dict, j: int, alpha: float, required: float, routes) -> None:
+    """One certification attempt, recomputed from its recorded counts with SciPy alone (not vcrl's code)."""
+    from scipy.stats import beta
+
+    assert a["attempt"] == j
+    assert a["alpha"] == _approx(alpha * 6 / (math.pi**2 * j**2))  # sum over j <= alpha
+    share = a["alpha"] / len(a["route"])
+    bounds = {}
+    for n, c in a["subsystems"].items():
+        assert n in a["route"] and c["confidence"] == _approx(1 - share)
+        assert c["trials"] == [c["rollouts_per_state"]] * len(c["trials"])
+        k, m = np.asarray(c["successes"]), np.asarray(c["trials"])
+        per_state = np.where(k > 0, beta.ppf(share, np.maximum(k, 1), m - k + 1), 0.0)
+        bounds[n] = float(per_state.min())
+        assert c["bound"] == _approx(bounds[n])
+        if "exact" in c:
+            assert c["violated"] == (c["bound"] > c["exact"] + 1e-12)
+    value = max(route_value(rt, {n: bounds.get(n, 0.0) for n in rt}) for rt in routes)
+    assert a["value"] == _approx(value)
+    assert a["passed"] == (value >= required)
+
+
 def route_value(route, values: dict) -> float:
     return math.prod(values[n] for n in route)
 
@@ -234,11 +256,13 @@ def check_run(
     else:
         assert s["confidence"] == config["loop"]["confidence"]
 
+    statistical = estimator == "rollouts"
+    margin = config["loop"]["certify_margin"]
     prev = {
         n: {"lower_bound": 0.0, "capped": False, "steps": 0, "optimal": s["subsystems"][n].get("optimal")}
         for n in names
     }
-    total = 0
+    total, pending, attempts = 0, [], 0
     for r in lines:
         subs = r["subsystems"]
         assert list(subs) == names
@@ -246,9 +270,18 @@ def check_run(
         if exact:
             assert r["exact_success"] is not None
             assert r["exact_success"] >= r["guaranteed_success"] - TOL, r["iteration"]
-        # the guarantee is the HLM value of certified values, the prediction that of point estimates
+        # the planned success is the HLM value of the planning values, the prediction that of point estimates
         cert = {n: certified(subs[n], capability_bounds) for n in names}
-        assert r["guaranteed_success"] == _approx(max(route_value(rt, cert) for rt in routes)), r["iteration"]
+        assert r["planned_success"] == _approx(max(route_value(rt, cert) for rt in routes)), r["iteration"]
+        passed = [a for a in r["certifications"] if a["passed"]]
+        if not statistical:  # exact planning values: the planned success is the guarantee
+            assert r["certifications"] == [] and r["guaranteed_success"] == r["planned_success"]
+        else:  # only a passing certification attempt grants a guarantee: its value, recomputed from its counts
+            for a in r["certifications"]:
+                attempts += 1
+                check_attempt(a, attempts, 1 - config["loop"]["confidence"], 1 - delta, routes)
+            assert len(passed) <= 1 and (not passed or r["certifications"][-1] is passed[0])  # stops at a pass
+            assert r["guaranteed_success"] == (passed[0]["value"] if passed else 0.0)
         point = {n: subs[n]["estimate"] for n in names}
         assert r["predicted_success"] == _approx(max(route_value(rt, point) for rt in routes)), r["iteration"]
         assert tuple(r["route"]) in routes or r["guaranteed_success"] == 0.0
@@ -271,8 +304,13 @@ def check_run(
         t = r["trained"]
         assert not prev[t]["capped"], f"capped subsystem {t} trained again at iteration {r['iteration']}"
         gaps = {n: req[n] - certified(prev[n], capability_bounds) for n in names if not prev[n]["capped"]}
-        assert t == max(gaps, key=lambda n: (gaps[n], -names.index(n))), (r["iteration"], gaps)
-        assert gaps[t] > 1e-12
+        top = max(gaps, key=lambda n: (gaps[n], -names.index(n)))
+        if gaps[top] <= 1e-12:  # every requirement met: only a failed attempt's short subsystem is trained
+            assert statistical and pending and t == pending[0], (r["iteration"], gaps, pending)
+        else:
+            assert t == top, (r["iteration"], gaps)
+        if t in pending:
+            pending.remove(t)
         # steps: the trained subsystem gained exactly steps_trained, nobody else changed
         assert 0 < r["steps_trained"] <= n_train
         assert subs[t]["steps"] == prev[t]["steps"] + r["steps_trained"]
@@ -285,15 +323,36 @@ def check_run(
         assert r["total_steps"] == total <= budget
         if exact and estimator == "exact":
             assert subs[t]["lower_bound"] == subs[t]["exact"]
-        else:  # a Clopper-Pearson lower bound lies below the rollout mean
-            assert subs[t]["lower_bound"] <= subs[t]["estimate"]
+        else:  # the working value: the worst entry state's mean (<= the mean) minus the margin
+            assert subs[t]["lower_bound"] <= max(0.0, subs[t]["estimate"] - margin) + TOL
         prev = subs
+        for a in r["certifications"]:  # a failed attempt lowers its short subsystems' working values to their bounds
+            if a["passed"]:
+                continue
+            gap = {n: a["subsystems"][n]["bound"] - a["requirements"][n] for n in a["route"]}
+            short = sorted((n for n in a["route"] if gap[n] < 0), key=lambda n: gap[n])
+            # an HLM verdict fails only with a subsystem below its requirement; an end-to-end one may not
+            assert short or "end_to_end" in a, "a failed attempt has a subsystem below its requirement"
+            short = short or [min(a["route"], key=lambda n: gap[n])]
+            prev = {
+                n: {**v, "lower_bound": min(v["lower_bound"], a["subsystems"][n]["bound"])} if n in short else v
+                for n, v in prev.items()
+            }
+            pending = [n for n in short if not prev[n]["capped"]]
     assert s["total_steps"] == total <= budget
     # the summary repeats the last line
     last = lines[-1]
-    for k in ("guaranteed_success", "predicted_success", "empirical_success", "exact_success"):
+    for k in ("guaranteed_success", "planned_success", "predicted_success", "empirical_success", "exact_success"):
         assert s[k] == last[k], k
-    assert s["path"] == last["route"]
+    assert s["path"] == last.get("guaranteed_route", last["route"])
+    if statistical:
+        assert s["certification"]["attempts"] == attempts
+        all_attempts = [a for r in lines for a in r["certifications"]]
+        assert s["certification"]["alpha_spent"] == _approx(sum(a["alpha"] for a in all_attempts))
+        assert s["certification"]["alpha_spent"] <= 1 - config["loop"]["confidence"] + TOL
+        assert s["certification"]["steps"] == sum(a["steps"] for a in all_attempts)
+    else:
+        assert s["certification"] is None and s["self_check"] is None
     for n in names:
         for k in ("estimate", "lower_bound", "steps", "capped"):
             assert s["subsystems"][n][k] == last["subsystems"][n][k], (n, k)

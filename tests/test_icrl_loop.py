@@ -110,17 +110,28 @@ def test_same_seed_same_run_and_other_seed(labyrinth_run, tmp_path):
 
 
 def test_rollout_estimator_certifies_with_confidence(tmp_path):
-    """estimator: rollouts plans with Clopper-Pearson lower bounds; the summary then states its confidence."""
+    """estimator: rollouts plans with working values and ends satisfied only by a certification attempt on fresh
+    rollouts; the summary states its confidence, and the certified bounds sit below the exact values."""
     s, run = run_optimal(tmp_path, TWO_ROOMS, "cp", config={"loop": {"estimator": "rollouts", "n_train": 10_000}})
     s, lines = check_run(
         run, routes=ROUTES["two-rooms"], n_train=10_000, n_max=500_000, rollouts=300, estimator="rollouts"
     )
     assert s["status"] == "satisfied" and s["confidence"] == 0.95
+    assert s["reason"].startswith("certified on fresh rollouts at attempt ")
+    attempt = lines[-1]["certifications"][-1]
+    assert attempt["passed"] and s["guaranteed_success"] == attempt["value"] and s["path"] == attempt["route"]
     for n in s["path"]:
         v = s["subsystems"][n]
-        # 300 rollouts of a near-deterministic policy: the certified value is well below the exact one
-        assert v["lower_bound"] < v["exact"] and v["lower_bound"] <= v["estimate"]
+        # the working value is the rollout mean less the margin, never above the mean
+        assert v["lower_bound"] <= v["estimate"] - 0.005 + 1e-12
+        # the certified bound of a near-deterministic policy lies below its exact value (the self-check)
+        c = attempt["subsystems"][n]
+        assert c["bound"] <= c["exact"] and not c["violated"]
     assert s["guaranteed_success"] < s["exact_success"]
+    assert s["self_check"] == {
+        "bounds": sum(len(a["route"]) for r in lines for a in r["certifications"]),
+        "violations": 0,
+    }
 
 
 # ---------------------------------------------------------------- budget
@@ -154,12 +165,16 @@ def test_infeasible_from_the_start_tight_horizons(tmp_path):
     storm = storm_caps(DATA / "two-rooms-tight.yaml")
     ab, cd = storm["a"] * storm["b"], storm["c"] * storm["d"]
     assert (round(ab, 5), round(cd, 5)) == (0.53464, 0.48163)
-    best = re.match(r"the upper bounds allow at most ([0-9.e+-]+) < ", reason)
+    # only sigma* caps block: the verdict may claim impossibility within the horizons
+    assert reason.startswith("infeasible: no policy can reach 1 - delta within the horizons: ")
+    best = re.search(r": at most ([0-9.e+-]+) < ", reason)
     assert best and float(best.group(1)) == pytest.approx(max(ab, cd), abs=1e-9), reason
     # the blocking subsystems of each route are named
     routes = dict(re.findall(r"(a-b|c-d) at most ([0-9.e+-]+)", reason))
     assert float(routes["a-b"]) == pytest.approx(ab, abs=1e-9) and float(routes["c-d"]) == pytest.approx(cd, abs=1e-9)
-    assert "(capped by a, b)" in reason and "(capped by c, d)" in reason
+    for n in "abcd":
+        assert f"{n} (sigma* cap: no policy does better than {storm[n]:.6g} within T_c)" in reason
+    assert "capped by a (" in reason and "capped by c (" in reason and "budget cap" not in reason
     opt = {n: v["optimal"] for n, v in s["subsystems"].items()}
     assert opt["a"] * opt["b"] == pytest.approx(ab, abs=1e-9) and opt["c"] * opt["d"] == pytest.approx(cd, abs=1e-9)
     assert all(v["requirement"] is None for v in s["subsystems"].values())
@@ -171,7 +186,7 @@ def test_infeasible_tiny_delta_names_blocking_subsystems(tmp_path):
     s, run = run_optimal(tmp_path, TWO_ROOMS, "tiny-delta", "--delta", "1e-6")
     check_run(run, routes=ROUTES["two-rooms"], n_train=50_000, n_max=500_000, rollouts=300)
     assert s["status"] == "infeasible" and s["total_steps"] == 0 and s["delta"] == 1e-6
-    assert "< 0.999999" in s["reason"] and "(capped by " in s["reason"]
+    assert "< 0.999999" in s["reason"] and "capped by " in s["reason"] and "sigma* cap" in s["reason"]
 
 
 @pytest.mark.parametrize("bounds", [True, False])
@@ -190,14 +205,21 @@ def test_infeasible_left_route_with_and_without_capability_bounds(tmp_path, boun
     )
     assert s["status"] == "infeasible"
     assert "c0-c4-c5-c9 at most" in s["reason"]
-    if bounds:
+    if bounds:  # sigma* alone forbids 1 - delta: impossible within the horizons, and said so
         assert s["iterations"] == 0 and s["total_steps"] == 0
-        assert "capped by c0, c4, c5" in s["reason"]  # c9's sigma* is 1
-    else:
+        assert s["reason"].startswith("infeasible: no policy can reach")
+        assert "capped by c0 (sigma* cap" in s["reason"] and "c9 (" not in s["reason"]  # c9's sigma* is 1
+    else:  # budget caps from N_max: not certifiable, which claims no impossibility
         assert s["iterations"] > 0
         capped = [n for n, v in s["subsystems"].items() if v["capped"]]
         assert capped and all(s["subsystems"][n]["steps"] == 100_000 for n in capped)
-        assert f"capped by {', '.join(capped)}" in s["reason"]
+        assert s["reason"].startswith("not certifiable under the caps: ")
+        assert "no policy" not in s["reason"] and "sigma*" not in s["reason"]
+        for n in capped:
+            assert (
+                f"{n} (budget cap: exact {s['subsystems'][n]['lower_bound']:.6g}, not certifiable after 100000 steps)"
+                in s["reason"]
+            )
         assert all(v["optimal"] is None for v in s["subsystems"].values())
 
 

@@ -218,10 +218,15 @@ def test_honest_infeasible_after_refinement(runs, jax_cache):  # noqa: F811
     )
     assert s["status"] == "infeasible", s["reason"]
     reason = s["reason"]
-    assert reason.startswith("the upper bounds allow at most ") and "< 0.97" in reason
-    assert "a-b at most" in reason and "c-d at most" in reason
+    # budget caps are involved: the verdict is "not certifiable", not a claim of impossibility
+    assert reason.startswith("not certifiable under the caps: at most ") and "< 0.97" in reason
+    assert "a-b at most" in reason and "c-d at most" in reason and "no policy can reach" not in reason
     capped = [n for n, v in s["subsystems"].items() if v["capped"]]
-    assert capped and all(n in reason for n in capped)
+    for n in capped:
+        v = s["subsystems"][n]
+        if f"{n} (" in reason:  # a blocking capped subsystem is named as a budget cap, with its steps
+            assert f"{n} (budget cap: exact {v['lower_bound']:.6g}, not certifiable after {v['steps']} steps)" in reason
+    assert any(f"{n} (budget cap" in reason for n in capped)
     # every route is blocked by a subsystem capped below what the route needs
     for route in ROUTES["two-rooms"]:
         assert any(s["subsystems"][n]["capped"] for n in route), route

@@ -122,8 +122,15 @@ def _progress_printer(console):
             console.print(
                 f"iteration {r['iteration']:>3}  {r['trained']:<5} exact {sub['exact'] if sub['exact'] is not None else float('nan'):.4f}"
                 f"  steps {r['total_steps']:>9,}  {sps:>8,.0f} steps/s  route {'-'.join(r['route']) or '-'}"
-                f"  guaranteed {r['guaranteed_success']:.4f}  predicted {r['predicted_success']:.4f}"
-                f"  empirical {r['empirical_success']['mean']:.3f}"
+                f"  guaranteed {r['guaranteed_success']:.4f}  planned {r['planned_success']:.4f}"
+                f"  predicted {r['predicted_success']:.4f}  empirical {r['empirical_success']['mean']:.3f}"
+            )
+        elif ev["event"] == "certification":
+            a = ev["attempt"]
+            console.print(
+                f"certification attempt {a['attempt']} on {'-'.join(a['route'])}: "
+                f"{'passed' if a['passed'] else 'failed'}, certified {a['value']:.4f} from "
+                f"{a['steps']:,} fresh rollout steps (alpha {a['alpha']:.3g}, {a['alpha_spent']:.3g} spent)"
             )
 
     return on_event
@@ -135,7 +142,8 @@ def _print_summary(console, out: dict, rundir) -> None:
     table = Table(
         title=f"ICRL: {out['status']} after {out['iterations']} iterations, {out['total_steps']:,} training steps"
     )
-    for col in ("subsystem", "requirement", "certified", "estimate", "optimal", "ratio", "steps", "capped"):
+    planned = "exact" if out["confidence"] is None else "working"
+    for col in ("subsystem", "requirement", planned, "estimate", "optimal", "ratio", "steps", "capped"):
         table.add_column(col, justify="left" if col == "subsystem" else "right")
     route = set(out["path"])
     fmt = lambda x: "-" if x is None else f"{x:.4f}"
@@ -154,7 +162,9 @@ def _print_summary(console, out: dict, rundir) -> None:
     emp = out["empirical_success"] or {}
     console.print(f"route: {' -> '.join(out['path']) or '(none)'}   status: {out['status']} ({out['reason']})")
     console.print(
-        f"guaranteed success {out['guaranteed_success']:.4f}  (required {1 - out['delta']:.4f}; Theorem 1 lower bound)\n"
+        f"guaranteed success {out['guaranteed_success']:.4f}  (required {1 - out['delta']:.4f}; "
+        + ("exact for the tabular model" if out["confidence"] is None else f"with confidence {out['confidence']:g}")
+        + ")\n"
         f"predicted success  {out['predicted_success']:.4f}  (the paper's point estimate)\n"
         f"exact success      {fmt(out['exact_success'])}\n"
         f"empirical success  {fmt(emp.get('mean'))}  [{fmt(emp.get('lower'))}, {fmt(emp.get('upper'))}] from {emp.get('rollouts', 0)} rollouts\n"
@@ -241,9 +251,17 @@ def cmd_verify(args) -> int:
     con = Console()
     con.print(table)
     con.print(
-        f"route {' -> '.join(out['route']) or '-'}: guaranteed {out['guaranteed_success']:.4f}, exact {f(out['exact_success'])}, "
-        f"empirical {out['empirical_success']:.4f} ({out['rollouts']} rollouts); Theorem 1 {'holds' if out['theorem1_holds'] else 'VIOLATED'}"
+        f"route {' -> '.join(out['route']) or '-'}: guaranteed {out['guaranteed_success']:.4f} ({out['guarantee']}), "
+        f"exact {f(out['exact_success'])}; Theorem 1 {'holds' if out['theorem1_holds'] else 'VIOLATED'}\n"
+        f"fresh check (not part of the certificate): empirical {out['empirical_success']:.4f} "
+        f"from {out['rollouts']} new rollouts"
     )
+    rec = out["recorded_certificate"]
+    if rec is not None:
+        con.print(
+            f"certificate recomputed from the recorded rollouts of attempt {rec['attempt']}: {rec['value']:.6f} "
+            f"({'matches' if rec['matches'] else 'DIFFERS FROM'} the recorded {rec['recorded_value']:.6f})"
+        )
     return 0
 
 

@@ -192,8 +192,9 @@ def finish(loop: ICRL, state: LoopState, rundir: RunDir) -> dict:
 
 
 def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> dict:
-    """Re-check a run's saved policies without training: exact sigma where the backend is exact, fresh rollouts."""
-    from vcrl.icrl import derive_seed, guaranteed_plan
+    """Re-check a run without training: its recorded certificate, exact sigma where the backend is exact,
+    and a separate check on fresh rollouts (which grants nothing: it is one more look at the data)."""
+    from vcrl.icrl import certificate_value, derive_seed, planned
     from vcrl.icrl.backend import exact_backend
     from vcrl.verify import composite_success, subsystem_success
     from vcrl.verify.estimate import subsystem_confidence
@@ -207,6 +208,20 @@ def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> d
     state = LoopState.from_dict(saved)
     policies = rundir.load_policies(state, backend)
     exact_be = exact_backend(backend)
+    # the certificate, recomputed from the attempts' recorded counts alone
+    attempts = [a for r in state.history for a in r.get("certifications", [])]
+    passing = next((a for a in attempts if a["passed"]), None)
+    recorded = None
+    if passing is not None:
+        value = certificate_value(backend.spec, passing)
+        recorded = {
+            "attempt": passing["attempt"],
+            "value": value,
+            "recorded_value": passing["value"],
+            "matches": abs(value - passing["value"]) <= 1e-12,
+            "confidence": cfg.confidence,
+            "attempts": len(attempts),
+        }
     n = rollouts or cfg.estimate_rollouts
     base = derive_seed(cfg.seed if seed is None else seed, 10**6, 0, 3)
     conf = subsystem_confidence(cfg.confidence, len(backend.spec.subsystems))
@@ -226,20 +241,31 @@ def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> d
         }
         if exact is not None:
             state.subsystems[c.name].lower_bound = exact.infimum
-    hlm, plan = guaranteed_plan(backend.spec, state)
+    hlm, plan = planned(backend.spec, state)  # with exact infima where the backend is exact
     exact_value = None
     if exact_be is not None:
         tables = {name: exact_be.table(name, policies.get(name)) for name in hlm.names}
         exact_value = float(composite_success(exact_be.mdp, hlm, plan.policy, tables))
     comp = backend.composite_rollouts(hlm, plan.policy, policies, max(n, 300), base + 99)
+    exact_mode = cfg.estimator == "exact"
+    guaranteed = plan.value if exact_mode else (recorded["value"] if recorded else 0.0)
     return {
         "run": str(out),
         "route": list(plan.path),
-        "guaranteed_success": plan.value,
+        "guaranteed_success": guaranteed,
+        "guarantee": "exact for the tabular model"
+        if exact_mode
+        else f"with confidence {cfg.confidence:g} (recomputed from the recorded certification rollouts)",
+        "recorded_certificate": recorded,
         "exact_success": exact_value,
+        "fresh_check": {
+            "what": "fresh rollouts drawn by vcrl verify: a separate check, not part of the run's certificate",
+            "empirical_success": comp.successes / comp.rollouts,
+            "rollouts": comp.rollouts,
+        },
         "empirical_success": comp.successes / comp.rollouts,
         "rollouts": comp.rollouts,
-        "theorem1_holds": exact_value is None or exact_value >= plan.value - 1e-9,
+        "theorem1_holds": exact_value is None or exact_value >= guaranteed - 1e-9,
         "subsystems": subs,
     }
 

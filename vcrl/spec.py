@@ -20,6 +20,7 @@ from typing import Any
 import yaml
 
 from vcrl import yamlio
+from vcrl.fields import check_keys
 
 State = Hashable
 
@@ -278,9 +279,10 @@ def spec_from_dict(data: Any, delta: float | None = None) -> Spec:
         if not isinstance(raw, Mapping):
             raise SpecFormatError(f"subsystem #{k} must be a mapping")
         name = raw.get("name", f"#{k}")
-        extra = set(raw) - known
-        if extra:
-            raise SpecFormatError(f"subsystem '{name}' has unknown fields: {', '.join(sorted(map(str, extra)))}")
+        try:
+            check_keys(raw, known, "fields")
+        except ValueError as exc:
+            raise SpecFormatError(f"subsystem '{name}' has {exc}") from None
         for key in ("name", "entry", "exit", "horizon"):
             if key not in raw:
                 raise SpecFormatError(f"subsystem '{name}' has no '{key}' field")

@@ -32,7 +32,7 @@ TRAINERS = ("ppo", "optimal")
 class LabyrinthBackend:
     """ICRL's view of a layout: trainer `ppo` (JAX PPO, default) or `optimal` (value iteration oracle)."""
 
-    capabilities = frozenset({Capability.EXACT, Capability.CAPABILITY_BOUNDS})
+    capabilities = frozenset({Capability.EXACT, Capability.CAPABILITY_BOUNDS, Capability.FINITE_ENTRY})
 
     def __init__(
         self,

@@ -3,7 +3,10 @@
 `PPOTrainer` trains one PPO policy per subsystem on the functional JAX
 environment of the layout (`vcrl.envs.jax_env`), with the network input
 chosen by `observation`; its policy table applies the network to every
-tabular state's input.  `OracleTrainer` (`--trainer optimal`) charges the
+tabular state's input (float32 probabilities, renormalised in float64).  The
+executed sampler draws from those float32 probabilities and a float32 slip
+CDF, so it differs from the verified table by float32 rounding (of the order
+of 1e-6 in total variation per step; README, "What exact covers").  `OracleTrainer` (`--trainer optimal`) charges the
 steps it is asked for and returns a deterministic policy greedy in the
 finite-horizon value iteration of the tabular model (`vcrl.verify`).
 """

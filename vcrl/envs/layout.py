@@ -40,6 +40,7 @@ import numpy as np
 import yaml
 
 from vcrl import yamlio
+from vcrl.fields import check_keys
 from vcrl.spec import Spec, SpecError, Subsystem, Task, validate
 
 State = tuple[int, int, int]
@@ -343,14 +344,20 @@ def _map_rows(value: Any, where: str) -> tuple[str, ...]:
     return tuple(r.rstrip("\r") for r in rows)
 
 
+def _check_keys(data: Mapping, known, what: str, prefix: str) -> None:
+    """`vcrl.fields.check_keys` as a LayoutError that starts with `prefix`."""
+    try:
+        check_keys(data, known, what)
+    except ValueError as exc:
+        raise LayoutError(f"{prefix}{exc}") from None
+
+
 def layout_from_dict(data: Any, source: str = "") -> Layout:
     """Build and validate a `Layout` from parsed YAML data; `source` names it in errors."""
     where = f"{source}: " if source else ""
     if not isinstance(data, Mapping):
         raise LayoutError(f"{where}a layout must be a mapping with at least 'map' and 'subsystems'")
-    extra = set(data) - _TOP_FIELDS
-    if extra:
-        raise LayoutError(f"{where}unknown layout fields: {', '.join(sorted(map(str, extra)))}")
+    _check_keys(data, _TOP_FIELDS, "layout fields", where)
     for key in ("map", "slip", "subsystems"):
         if key not in data:
             raise LayoutError(f"{where}the layout has no '{key}' field")
@@ -360,9 +367,7 @@ def layout_from_dict(data: Any, source: str = "") -> Layout:
 
     slip = data["slip"]
     if isinstance(slip, Mapping):
-        unknown = set(slip) - {"probability", "convention"}
-        if unknown:
-            raise LayoutError(f"{where}unknown slip fields: {', '.join(sorted(map(str, unknown)))}")
+        _check_keys(slip, ("probability", "convention"), "slip fields", where)
         if "probability" not in slip:
             raise LayoutError(f"{where}the slip has no 'probability' field")
         p, convention = _number(slip["probability"]), slip.get("convention", "paper")
@@ -395,9 +400,7 @@ def layout_from_dict(data: Any, source: str = "") -> Layout:
         if not isinstance(raw, Mapping):
             raise LayoutError(f"{where}subsystem #{k} must be a mapping with name, entry and exit")
         sname = raw.get("name", f"#{k}")
-        unknown = set(raw) - _SUB_FIELDS
-        if unknown:
-            raise LayoutError(f"{where}subsystem '{sname}' has unknown fields: {', '.join(sorted(map(str, unknown)))}")
+        _check_keys(raw, _SUB_FIELDS, "fields", f"{where}subsystem '{sname}' has ")
         for key in ("name", "entry", "exit"):
             if key not in raw:
                 raise LayoutError(f"{where}subsystem '{sname}' has no '{key}' field")

@@ -9,7 +9,7 @@ from vcrl.icrl.backend import (
     PolicyState,
 )
 from vcrl.icrl.config import ICRLConfig
-from vcrl.icrl.loop import ICRL, STATUSES, Recorder, certified_spec, derive_seed, guaranteed_plan
+from vcrl.icrl.loop import ICRL, STATUSES, Recorder, certificate_value, derive_seed, planned, planning_spec
 from vcrl.icrl.state import LoopState, SubsystemRecord
 from vcrl.icrl.summary import summary
 
@@ -26,8 +26,9 @@ __all__ = [
     "Recorder",
     "STATUSES",
     "SubsystemRecord",
-    "certified_spec",
+    "certificate_value",
     "derive_seed",
-    "guaranteed_plan",
+    "planned",
+    "planning_spec",
     "summary",
 ]

@@ -13,6 +13,13 @@ matching protocol below.
   the infimum over I_c, Theorem 1 exact for the stated model and policy).
 - `Capability.CAPABILITY_BOUNDS`: the backend knows inf_s sigma*_c(s), the best
   any policy can do within T_c, a hard cap on p_c for the refinement.
+- `Capability.FINITE_ENTRY`: every entry set in `spec` is the finite set of
+  states the subsystem can be entered in, and `estimate` rolls out from each
+  of them, so per-state bounds cover the infimum Theorem 1 needs.  Without it
+  (entry regions that are sampled, such as discs in a continuous state space)
+  per-subsystem samples bound an average over the sampled entry
+  distribution, so a statistical `satisfied` rests on an end-to-end
+  certificate from fresh rollouts of the composed system instead.
 """
 
 from __future__ import annotations
@@ -41,6 +48,7 @@ class Capability(enum.Enum):
 
     EXACT = "exact"
     CAPABILITY_BOUNDS = "capability_bounds"
+    FINITE_ENTRY = "finite_entry"
 
 
 @dataclass(frozen=True)

@@ -19,10 +19,15 @@ class ICRLConfig:
     rollouts: int = 300  # composite evaluation per iteration
     estimate_rollouts: int = 300  # per subsystem estimate
     confidence: float = 0.95  # task-level confidence of rollout bounds (split by a union bound)
-    estimator: str = "exact"  # "exact" (tabular) or "rollouts" (Clopper-Pearson)
+    estimator: str = "exact"  # "exact" (tabular) or "rollouts" (statistical; certified on fresh rollouts)
     capability_bounds: bool = True  # hard caps inf sigma*_c where the backend knows them
     solver: str = "exact"
     seed: int = 0
+    # rollouts mode: the loop plans with (worst entry state's rollout mean - certify_margin) and certifies a route
+    # when those values meet 1 - delta; each attempt draws enough fresh rollouts to pass with probability >= 0.9
+    # when every route subsystem exceeds its certification requirement by certify_margin (vcrl.verify.certify)
+    certify_margin: float = 0.005
+    max_certifications: int = 20  # attempts before the run ends budget_exhausted
 
     def __post_init__(self):
         for name in ("n_train", "n_max", "rollouts", "estimate_rollouts"):
@@ -45,6 +50,17 @@ class ICRLConfig:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        m = self.certify_margin
+        if isinstance(m, bool) or not isinstance(m, int | float) or not 0.0 < m < 1.0:
+            raise ValueError(f"certify_margin must lie in (0, 1), got {m!r}")
+        k = self.max_certifications
+        if isinstance(k, bool) or not isinstance(k, int) or k <= 0:
+            raise ValueError(f"max_certifications must be a positive integer, got {k!r}")
+
+    @property
+    def alpha(self) -> float:
+        """The error probability the whole run's statistical guarantee may spend: 1 - confidence."""
+        return 1.0 - self.confidence
 
     @property
     def total_budget(self) -> int:

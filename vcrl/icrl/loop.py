@@ -2,19 +2,35 @@
 
 Each iteration:
 1. solve the refinement (15)-(17) for the task property P(<> F_targ) >= 1 - delta,
-   with hard lower bounds p_c >= (certified estimate of c) and hard upper
-   bounds p_c <= estimate for capped subsystems and, where the backend
+   with hard lower bounds p_c >= (the planning value of c) and hard upper
+   bounds p_c <= that value for capped subsystems and, where the backend
    declares capability bounds, p_c <= inf_s sigma*_c(s) from the start;
-2. train the uncapped subsystem with the largest gap p_c - estimate for
+2. train the uncapped subsystem with the largest gap p_c - value for
    N_train steps; cap it (UBConst) once it has used N_max steps;
-3. re-estimate it: exactly (backends declaring Capability.EXACT) or by a
-   Clopper-Pearson lower bound from rollouts;
-4. replan the meta-policy on the certified values and evaluate the composite
-   system (exactly where the backend is exact, and by rollouts).
-The run ends `satisfied` when the guaranteed success (the HLM value with
-certified p_c, Theorem 1) reaches 1 - delta, `infeasible` when no route can
-under the caps, and `budget_exhausted` when the global step budget is spent.
-Capped subsystems are never trained again, so with the budget every run ends.
+3. re-estimate it;
+4. replan the meta-policy and evaluate the composite system (exactly where
+   the backend is exact, and by rollouts).
+
+Two estimators, two kinds of guarantee:
+
+- `exact` (backends declaring Capability.EXACT): the planning value is the
+  exact inf_s sigma_c(s) of the executed policy's table, so the HLM value is
+  Theorem 1's bound, exact for the tabular model; the run ends `satisfied`
+  as soon as it reaches 1 - delta.
+- `rollouts`: the planning value is a working estimate (the worst entry
+  state's rollout mean - certify_margin), which may decide what to train but
+  never grants a guarantee.  When the working values meet 1 - delta, the loop
+  freezes the policies, fixes the route, and makes a certification attempt on
+  fresh rollouts that spends its own share alpha_j of alpha = 1 - confidence
+  (`vcrl.verify.certify`); only a passing attempt ends the run `satisfied`,
+  with confidence 1 - alpha whatever the loop looked at before.  A failed
+  attempt's alpha is spent, and its short subsystems are trained again.
+
+The run ends `infeasible` when no route can reach 1 - delta under the caps
+(the reason says, for each blocking cap, whether it is sigma* or a budget
+cap), and `budget_exhausted` when the global step budget, or the number of
+certification attempts, is spent.  Capped subsystems are never trained
+again, so with the budget every run ends.
 
 The loop talks to its environment only through the `Backend` protocol
 (`vcrl.icrl.backend`) and persists through a `Recorder` (the run directory),
@@ -23,8 +39,9 @@ so it imports no environment, learner, CLI or plotting code.
 
 from __future__ import annotations
 
+import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict
 from typing import Any, Protocol
 
@@ -32,16 +49,18 @@ import numpy as np
 
 from vcrl.hlm import HLM, build_hlm, max_reach
 from vcrl.hlm.planning import Plan
-from vcrl.icrl.backend import Backend, bounded_backend, exact_backend
+from vcrl.icrl.backend import Backend, Capability, bounded_backend, exact_backend
 from vcrl.icrl.config import ICRLConfig
 from vcrl.icrl.state import LoopState, SubsystemRecord
 from vcrl.properties import Reach
 from vcrl.spec import Spec
-from vcrl.synthesis import Decomposition, decompose
+from vcrl.synthesis import Decomposition, allocate, decompose
 from vcrl.verify import composite_success, subsystem_success
+from vcrl.verify.certify import CERTIFY_POWER, SubsystemCertificate, attempt_alpha, rollouts_to_certify
 from vcrl.verify.estimate import clopper_pearson_lower, clopper_pearson_upper, subsystem_confidence
 
 STATUSES = ("satisfied", "infeasible", "budget_exhausted")
+_CERTIFY = 4  # seed purpose of certification rollouts: a stream of their own, never shared with estimation
 
 
 class Recorder(Protocol):
@@ -57,8 +76,8 @@ def derive_seed(*parts: int) -> int:
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0] & 0x7FFFFFFF)
 
 
-def certified_spec(spec: Spec, state: LoopState) -> Spec:
-    """The spec with certified lower bounds as estimates, capped flags and capability bounds."""
+def planning_spec(spec: Spec, state: LoopState) -> Spec:
+    """The spec with the planning values as estimates, capped flags and capability bounds."""
     lower, capped, caps = {}, {}, {}
     for c in spec.subsystems:
         r = state.subsystems[c.name]
@@ -69,10 +88,31 @@ def certified_spec(spec: Spec, state: LoopState) -> Spec:
     return spec.with_estimates(lower, capped, caps)
 
 
-def guaranteed_plan(spec: Spec, state: LoopState) -> tuple[HLM, Plan]:
-    """The HLM with certified p_c, and the meta-policy maximising its reach: that value is Theorem 1's bound."""
-    hlm = build_hlm(certified_spec(spec, state))
+def planned(spec: Spec, state: LoopState) -> tuple[HLM, Plan]:
+    """The HLM with the planning values, and the meta-policy maximising its reach.
+
+    With the exact estimator its value is Theorem 1's bound; with rollouts it
+    is a working value, not a guarantee."""
+    hlm = build_hlm(planning_spec(spec, state))
     return hlm, max_reach(hlm, hlm.lower)
+
+
+def hlm_certificate_value(spec: Spec, attempt: Mapping[str, Any]) -> float:
+    """The HLM bound of an attempt, from its recorded counts alone: each route subsystem's minimum
+    per-entry-state Clopper-Pearson bound at the recorded confidence, 0 for the others, and the HLM's
+    maximal reach with those p_c (Theorem 1)."""
+    bounds = {name: SubsystemCertificate.from_dict(d).bound for name, d in attempt["subsystems"].items()}
+    hlm = build_hlm(spec.with_estimates({c.name: bounds.get(c.name, 0.0) for c in spec.subsystems}))
+    return max_reach(hlm, hlm.lower).value
+
+
+def certificate_value(spec: Spec, attempt: Mapping[str, Any]) -> float:
+    """Recompute the success an attempt certifies from its recorded counts alone (iterations.jsonl): the
+    end-to-end bound where the attempt has one (entry sets that are sampled), else the HLM bound."""
+    e2e = attempt.get("end_to_end")
+    if e2e is not None:
+        return float(clopper_pearson_lower(e2e["successes"], e2e["rollouts"], e2e["confidence"]))
+    return hlm_certificate_value(spec, attempt)
 
 
 class ICRL:
@@ -93,6 +133,11 @@ class ICRL:
         self.delta = config.delta if config.delta is not None else self.spec.task.delta
         self.task = Reach.from_delta(self.delta)
         self.exact = exact_backend(backend)
+        if config.estimator == "exact" and self.exact is None:
+            raise ValueError(
+                f"estimator 'exact' needs an exact backend; {type(backend).__name__} is not: use 'rollouts'"
+            )
+        self.statistical = config.estimator == "rollouts"
         self.policies: dict[str, Any] = {}
 
     # -- state --------------------------------------------------------------------------
@@ -111,7 +156,7 @@ class ICRL:
     # -- one estimate ----------------------------------------------------------------------
 
     def _estimate(self, name: str, state: LoopState, iteration: int) -> None:
-        """Re-estimate subsystem `name`: exact sigma where the backend is exact, plus rollouts (point estimate)."""
+        """Re-estimate subsystem `name`: exact sigma where the backend is exact, and rollouts."""
         cfg, be, rec = self.config, self.backend, state.subsystems[name]
         k = self.spec.names.index(name)
         policy = self.policies.get(name)
@@ -122,7 +167,136 @@ class ICRL:
         if self.exact is not None:
             exact = subsystem_success(self.exact.mdp, self.spec.subsystem(name), self.exact.table(name, policy))
             rec.exact, rec.exact_mean = exact.infimum, exact.mean
-        rec.lower_bound = rec.exact if cfg.estimator == "exact" and rec.exact is not None else est.lower_bound
+        if self.statistical:
+            rec.lower_bound = max(0.0, est.worst_mean - cfg.certify_margin)  # a working value, not a bound
+        else:
+            assert rec.exact is not None
+            rec.lower_bound = rec.exact
+
+    # -- certification (rollouts mode) ------------------------------------------------------
+
+    def _certify(self, state: LoopState, route: tuple[str, ...]) -> bool:
+        """One certification attempt on `route` with frozen policies (see the module docstring); True if it passes.
+
+        The attempt is recorded in the last iteration record's `certifications`
+        and in the alpha ledger of `state`, before any of its rollouts can
+        influence another decision."""
+        cfg, be = self.config, self.backend
+        j = state.attempts + 1
+        alpha_j = attempt_alpha(cfg.alpha, j)
+        finite = Capability.FINITE_ENTRY in be.capabilities
+        e2e_alpha = 0.0 if finite else alpha_j / 2  # the end-to-end certificate grants; the HLM bound is reported
+        spec_p = planning_spec(self.spec, state)
+        working = np.array([spec_p.subsystem(n).estimate for n in route])
+        target = math.log(self.task.threshold) if self.task.threshold > 0 else -math.inf
+        alloc = allocate(np.zeros(len(route)), working, target)
+        assert alloc is not None, "certification is only attempted when the working values meet 1 - delta"
+        requirements = dict(zip(route, (float(x) for x in alloc[0]), strict=True))
+        share = (alpha_j - e2e_alpha) / len(route)
+        n_states = sum(len(self.spec.subsystem(n).entry) for n in route)
+        power = CERTIFY_POWER ** (1.0 / n_states)  # every entry state of every route subsystem must pass
+        subs: dict[str, dict] = {}
+        steps = 0
+        for name in route:
+            c = self.spec.subsystem(name)
+            per_state = rollouts_to_certify(requirements[name], cfg.certify_margin, share, power)
+            seed = derive_seed(cfg.seed, j, self.spec.names.index(name), _CERTIFY)
+            est = be.estimate(name, self.policies.get(name), per_state * len(c.entry), 1.0 - share, seed)
+            steps += est.steps
+            cert = SubsystemCertificate(est.successes, est.trials, 1.0 - share, requirements[name])
+            entry = cert.to_dict() | {"rollouts_per_state": per_state, "steps": est.steps}
+            rec = state.subsystems[name]
+            if self.exact is not None:  # a free self-check: the bound against the exact value
+                exact = rec.exact if rec.exact is not None else self._exact_infimum(name)
+                entry["exact"] = exact
+                entry["violated"] = bool(cert.bound > exact + 1e-12)
+                state.self_check["bounds"] += 1
+                state.self_check["violations"] += int(entry["violated"])
+            subs[name] = entry
+        attempt = {"attempt": j, "alpha": alpha_j, "route": list(route), "subsystems": subs, "steps": steps}
+        hlm_value = hlm_certificate_value(self.spec, attempt)
+        if not finite:  # fresh rollouts of the composed system from the initial state, on the same fixed route
+            hlm_w, plan_w = planned(self.spec, state)
+            n_e2e = rollouts_to_certify(self.task.threshold, cfg.certify_margin, e2e_alpha, CERTIFY_POWER)
+            comp = be.composite_rollouts(
+                hlm_w,
+                plan_w.policy,
+                self.policies,
+                n_e2e,
+                derive_seed(cfg.seed, j, len(self.spec.subsystems), _CERTIFY),
+            )
+            attempt["end_to_end"] = {
+                "successes": comp.successes,
+                "rollouts": comp.rollouts,
+                "confidence": 1.0 - e2e_alpha,
+                "route": list(plan_w.path),
+                "steps": comp.steps,
+            }
+            steps += comp.steps
+            attempt["steps"] = steps
+            attempt["hlm_value_conditional"] = hlm_value  # holds for the sampled entry distributions only
+        value = certificate_value(self.spec, attempt)
+        passed = value >= self.task.threshold
+        state.attempts, state.alpha_spent = j, state.alpha_spent + alpha_j
+        state.certification_steps += steps
+        state.estimation_steps += steps
+        attempt |= {
+            "alpha_spent": state.alpha_spent,
+            "value": value,
+            "passed": passed,
+            "margin": cfg.certify_margin,
+            "requirements": requirements,
+        }
+        if passed:
+            state.certified = value
+        else:  # train the short subsystems before the next attempt; a capped one's working cap drops to its bound
+            shortfall = {n: subs[n]["bound"] - requirements[n] for n in route}
+            short = sorted((n for n in route if shortfall[n] < 0), key=lambda n: shortfall[n])
+            if not short:  # the end-to-end bound failed although every subsystem met its requirement
+                short = [min(route, key=lambda n: shortfall[n])]
+            for n in short:
+                state.subsystems[n].lower_bound = min(state.subsystems[n].lower_bound, subs[n]["bound"])
+            state.pending = [n for n in short if not state.subsystems[n].capped]
+        record = state.history[-1]
+        record.setdefault("certifications", []).append(attempt)
+        if passed:
+            record["guaranteed_success"], record["guaranteed_route"] = value, list(route)
+        self._emit("certification", attempt=attempt)
+        return passed
+
+    def _exact_infimum(self, name: str) -> float:
+        assert self.exact is not None
+        c = self.spec.subsystem(name)
+        return subsystem_success(self.exact.mdp, c, self.exact.table(name, self.policies.get(name))).infimum
+
+    # -- verdicts ---------------------------------------------------------------------------
+
+    def _infeasible_reason(self, dec: Decomposition, state: LoopState) -> str:
+        """Why no route reaches 1 - delta, naming for each blocking cap whether it is sigma* or a budget cap."""
+        reason = dec.reason
+        assert reason is not None
+        budget_capped = False
+
+        def cap(name: str) -> str:
+            nonlocal budget_capped
+            rec = state.subsystems[name]
+            if rec.capped and (rec.optimal is None or rec.lower_bound < rec.optimal - 1e-12):
+                budget_capped = True
+                what = "estimated" if self.statistical else "exact"
+                return f"{name} (budget cap: {what} {rec.lower_bound:.6g}, not certifiable after {rec.steps} steps)"
+            return f"{name} (sigma* cap: no policy does better than {rec.optimal:.6g} within T_c)"
+
+        routes = [
+            f"{'-'.join(r.path)} at most {r.max_success:.10g}"
+            + (f", capped by {', '.join(cap(n) for n in r.blocking)}" if r.blocking else "")
+            for r in reason.routes
+        ]
+        if not reason.routes:
+            return f"no route reaches the goal (required {reason.required:.10g})"
+        body = f"at most {reason.best_success:.10g} < {reason.required:.10g}: " + "; ".join(routes)
+        if budget_capped or self.statistical:
+            return "not certifiable under the caps: " + body
+        return "infeasible: no policy can reach 1 - delta within the horizons: " + body
 
     # -- the loop ------------------------------------------------------------------------------
 
@@ -137,10 +311,10 @@ class ICRL:
         budget = cfg.total_budget
         while True:
             it_start = time.perf_counter()
-            spec_i = certified_spec(self.spec, state)
+            spec_i = planning_spec(self.spec, state)
             dec = decompose(spec_i, self.task, cfg.solver)
             if not dec.feasible:
-                state.status, state.reason = "infeasible", str(dec.reason)
+                state.status, state.reason = "infeasible", self._infeasible_reason(dec, state)
                 break
             assert dec.requirements is not None
             gaps = {
@@ -149,16 +323,39 @@ class ICRL:
                 if not state.subsystems[c.name].capped
             }
             name = max(gaps, key=lambda n: (gaps[n], -self.spec.names.index(n)), default=None)
-            if name is None or gaps[name] <= 1e-12:
-                # every requirement is met by certified values: the guarantee holds
+            met = name is None or gaps[name] <= 1e-12
+            pending = [n for n in state.pending if not state.subsystems[n].capped]
+            if met and pending:  # a failed attempt's short subsystem is trained before the next attempt
+                name, met = pending[0], False
+            if met and (not self.statistical or self.task.threshold <= 0 or not dec.path):
+                # exact planning values meet every requirement, or 1 - delta asks nothing, or the initial
+                # state is a target state: no statistical certificate is needed
                 state.status, state.reason = "satisfied", "every requirement is met"
                 break
+            if met:
+                if state.attempts >= cfg.max_certifications:
+                    state.status = "budget_exhausted"
+                    state.reason = f"{cfg.max_certifications} certification attempts made, none passed"
+                    break
+                passed = self._certify(state, tuple(dec.path))
+                state.elapsed_s = time.perf_counter() - t_start
+                if passed:
+                    state.status = "satisfied"
+                    state.reason = (
+                        f"certified on fresh rollouts at attempt {state.attempts}: the guaranteed success reaches "
+                        f"1 - delta with confidence {cfg.confidence:g}"
+                    )
+                    break
+                if self.recorder is not None:  # the spent alpha is committed before anything else happens
+                    self.recorder.checkpoint(state, {}, be)
+                continue
             if state.total_steps >= budget:
                 state.status, state.reason = (
                     "budget_exhausted",
                     f"the global budget of {budget} training steps is spent",
                 )
                 break
+            assert name is not None
             rec = state.subsystems[name]
             n_steps = min(cfg.n_train, budget - state.total_steps)
             iteration = state.iteration + 1
@@ -176,6 +373,8 @@ class ICRL:
             self.policies[name] = policy
             rec.steps += trained
             state.total_steps += trained
+            if name in state.pending:
+                state.pending.remove(name)
             self._estimate(name, state, iteration)
             if rec.steps >= cfg.n_max:
                 rec.capped = True
@@ -184,7 +383,7 @@ class ICRL:
             record["wall_time_s"] = time.perf_counter() - it_start
             state.history.append(record)
             state.elapsed_s = time.perf_counter() - t_start
-            if record["guaranteed_success"] >= 1.0 - self.delta:
+            if not self.statistical and record["guaranteed_success"] >= 1.0 - self.delta:
                 state.status, state.reason = "satisfied", "the guaranteed success reaches 1 - delta"
             if self.recorder is not None:
                 self.recorder.checkpoint(state, {name: policy}, be, rows)
@@ -205,9 +404,9 @@ class ICRL:
     def _evaluate(
         self, state: LoopState, dec: Decomposition, trained: str | None, n_steps: int, train_time: float
     ) -> dict:
-        """Replan on certified values and evaluate the composition (the curves of Figure 4)."""
+        """Replan on the planning values and evaluate the composition (the curves of Figure 4)."""
         cfg, be = self.config, self.backend
-        hlm, plan = guaranteed_plan(self.spec, state)  # guaranteed: certified p_c (Theorem 1)
+        hlm, plan = planned(self.spec, state)
         point = hlm.params({n: state.subsystems[n].estimate for n in hlm.names})
         predicted = max_reach(hlm, point)  # the paper's prediction: point estimates
         exact = None
@@ -243,7 +442,11 @@ class ICRL:
             "route": list(plan.path),
             "predicted_success": predicted.value,
             "predicted_route": list(predicted.path),
-            "guaranteed_success": plan.value,
+            # exact estimator: the HLM value of exact infima is Theorem 1's bound; rollouts: only a passing
+            # certification attempt grants a guarantee (then set to its value), the planning value is not one
+            "planned_success": plan.value,
+            "guaranteed_success": 0.0 if self.statistical else plan.value,
             "empirical_success": empirical,
             "exact_success": exact,
+            "certifications": [],
         }

@@ -11,7 +11,9 @@ class SubsystemRecord:
 
     steps: int = 0
     capped: bool = False
-    lower_bound: float = 0.0  # certified: exact inf sigma, or a Clopper-Pearson bound
+    # the value the loop plans with: exact inf_s sigma_c(s) (estimator exact, a certified value), or the working
+    # value (worst entry state's rollout mean - certify_margin; estimator rollouts, never itself a certificate)
+    lower_bound: float = 0.0
     estimate: float = 0.0  # point estimate (rollout mean from uniform entry states, as the paper)
     exact: float | None = None  # exact inf_s sigma_c(s) where the backend is exact
     exact_mean: float | None = None
@@ -31,6 +33,13 @@ class LoopState:
     status: str | None = None
     reason: str | None = None
     elapsed_s: float = 0.0
+    # the alpha ledger of rollouts mode (vcrl.verify.certify): attempts made, alpha spent, their rollout steps
+    attempts: int = 0
+    alpha_spent: float = 0.0
+    certification_steps: int = 0
+    certified: float = 0.0  # the HLM value of the passing attempt's bounds (0 until one passes)
+    pending: list[str] = field(default_factory=list)  # failed in the last attempt: train before the next
+    self_check: dict[str, int] = field(default_factory=lambda: {"bounds": 0, "violations": 0})
 
     def to_dict(self) -> dict:
         return asdict(self)

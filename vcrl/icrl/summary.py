@@ -7,6 +7,33 @@ from vcrl.icrl.state import LoopState
 from vcrl.spec import Spec
 
 
+def guarantee_statement(state: LoopState, config: ICRLConfig, exact: bool) -> str:
+    """What `guaranteed_success` means for this run, in one sentence."""
+    g = state.history[-1]["guaranteed_success"] if state.history else 0.0
+    if config.estimator == "exact":
+        return (
+            f"the composed system succeeds with probability at least {g:.6g}, exact for the tabular model "
+            "(float64 tables of the executed policies; Theorem 1)"
+        )
+    if state.status == "satisfied" and state.attempts:
+        last = state.history[-1]["certifications"][-1]
+        how = (
+            "end to end, on fresh rollouts of the composed system from the initial state; the HLM bound "
+            f"{last['hlm_value_conditional']:.6g} holds only for the sampled entry distributions"
+            if "end_to_end" in last
+            else "on fresh rollouts of each route subsystem from every entry state"
+        )
+        return (
+            f"the composed system succeeds with probability at least {g:.6g} with confidence {config.confidence:g} "
+            f"(certified {how}; alpha {config.alpha:.3g} covers all {state.attempts} certification "
+            f"attempts, {state.alpha_spent:.3g} of it spent)"
+        )
+    return (
+        f"no statistical guarantee: no certification attempt passed ({state.attempts} made, "
+        f"alpha {state.alpha_spent:.3g} of {config.alpha:.3g} spent)"
+    )
+
+
 def summary(state: LoopState, config: ICRLConfig, spec: Spec, delta: float, exact: bool) -> dict:
     """The outcome; `exact` says whether the backend verified exactly (Capability.EXACT)."""
     last = state.history[-1] if state.history else None
@@ -24,6 +51,8 @@ def summary(state: LoopState, config: ICRLConfig, spec: Spec, delta: float, exac
             "steps": r.steps,
             "capped": r.capped,
         }
+    statistical = config.estimator == "rollouts"
+    path = (last.get("guaranteed_route") or last["route"]) if last else []
     return {
         "status": state.status,
         "reason": state.reason,
@@ -31,12 +60,28 @@ def summary(state: LoopState, config: ICRLConfig, spec: Spec, delta: float, exac
         "iterations": state.iteration,
         "total_steps": state.total_steps,
         "estimation_steps": state.estimation_steps,
+        "certification_steps": state.certification_steps,
         "wall_time_s": state.elapsed_s,
         "delta": delta,
-        "path": last["route"] if last else [],
+        "path": path,
         "predicted_success": last["predicted_success"] if last else 0.0,
+        "planned_success": last["planned_success"] if last else 0.0,
         "guaranteed_success": last["guaranteed_success"] if last else 0.0,
-        "confidence": None if (exact and config.estimator == "exact") else config.confidence,
+        "confidence": config.confidence if statistical else None,
+        "guarantee": guarantee_statement(state, config, exact),
+        "certification": (
+            {
+                "attempts": state.attempts,
+                "alpha": config.alpha,
+                "alpha_spent": state.alpha_spent,
+                "steps": state.certification_steps,
+                "margin": config.certify_margin,
+            }
+            if statistical
+            else None
+        ),
+        # rollouts mode on an exact backend: every certified bound checked against the exact value
+        "self_check": dict(state.self_check) if statistical and exact else None,
         "empirical_success": last["empirical_success"] if last else None,
         "exact_success": (last["exact_success"] if last else None) if exact else None,
         "subsystems": subs,

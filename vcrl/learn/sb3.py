@@ -277,6 +277,11 @@ class SB3Trainer:
         distribution; policies without one (DQN) give the greedy action, the
         one `predict(deterministic=True)` takes.  Image observations may be
         channel-last, as the environment returns them.
+
+        What gets certified is this table: for PPO and A2C the *sampling*
+        policy, not `predict(deterministic=True)` (a different, greedy policy
+        that a certificate of the sampling policy does not cover); for DQN the
+        greedy policy, which is what DQN runs.
         """
         torch, _ = _import_sb3()
         from gymnasium import spaces

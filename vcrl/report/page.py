@@ -50,6 +50,15 @@ def plot_success(history: list[dict], delta: float, plots: Path) -> Path:
         label="HLM predicted (point estimates)",
     )
     ax.plot(steps, [h["guaranteed_success"] for h in history], color="tab:green", label="guaranteed (Theorem 1)")
+    if any(h.get("planned_success", h["guaranteed_success"]) != h["guaranteed_success"] for h in history):
+        # rollouts mode: the loop plans with working values, which are not a guarantee
+        ax.plot(
+            steps,
+            [h["planned_success"] for h in history],
+            color="tab:olive",
+            ls="--",
+            label="planned (working values, not certified)",
+        )
     if any(h.get("exact_success") is not None for h in history):
         ax.plot(steps, [h.get("exact_success") for h in history], color="tab:purple", ls="-.", label="exact composite")
     ax.set_ylabel("task success")
@@ -164,6 +173,22 @@ def _fmt(x) -> str:
     return "-" if x is None else f"{x:.4f}" if isinstance(x, float) else str(x)
 
 
+def _explain(summary: dict) -> str:
+    """What the guaranteed success of this run is, honestly (exact, or with a stated confidence)."""
+    if summary.get("confidence") is None:
+        return (
+            "Guaranteed success is the HLM's reach probability with the exact infimum over entry states of each "
+            "subsystem's success, computed on the tabular model; by Theorem 1 it lower-bounds the composed system's "
+            "success, exactly for that model and the executed policies."
+        )
+    return (
+        "Guaranteed success comes only from a certification attempt on fresh rollouts (one-sided Clopper-Pearson "
+        f"bounds, alpha spent across attempts): it holds with confidence {summary['confidence']:g}. Working values "
+        "(rollout means minus the certification margin) decide what to train and are not certificates; the "
+        "guaranteed curve is 0 until an attempt passes."
+    )
+
+
 def write_report(run_dir: str | Path) -> Path:
     """Write plots/ and a self-contained report.html for a run directory; return the HTML path."""
     run = Path(run_dir)
@@ -203,7 +228,16 @@ def write_report(run_dir: str | Path) -> Path:
             ]
             for n, s in subs.items()
         ],
-        ["subsystem", "requirement", "certified", "point estimate", "best possible σ*", "σ / σ*", "steps", "capped"],
+        [
+            "subsystem",
+            "requirement",
+            "exact inf σ" if summary.get("confidence") is None else "working value",
+            "point estimate",
+            "best possible σ*",
+            "σ / σ*",
+            "steps",
+            "capped",
+        ],
     )
     emp = summary.get("empirical_success") or {}
     numbers = _table(
@@ -211,6 +245,7 @@ def write_report(run_dir: str | Path) -> Path:
             ["status", f"{summary.get('status')} ({summary.get('reason')})"],
             ["route", " → ".join(summary.get("path", [])) or "-"],
             ["guaranteed success (Theorem 1)", _fmt(summary.get("guaranteed_success"))],
+            ["what is guaranteed", summary.get("guarantee", "-")],
             ["predicted success (point estimates)", _fmt(summary.get("predicted_success"))],
             ["exact composite success", _fmt(summary.get("exact_success"))],
             [
@@ -235,9 +270,7 @@ def write_report(run_dir: str | Path) -> Path:
 table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}
 th{{background:#f3f3f3}}td:first-child{{text-align:left}}img{{max-width:100%}}</style></head><body>
 <h1>ICRL on {html.escape(config["layout"]["name"])}: {html.escape(str(summary.get("status")))}</h1>
-<p>Guaranteed success is the HLM's reach probability with certified subsystem success (exact infima over
-entry states where the environment is tabular); by Theorem 1 it lower-bounds the composed system's real
-success. The predicted success uses point estimates, as the paper does.</p>
+<p>{html.escape(_explain(summary))} The predicted success uses point estimates, as the paper does.</p>
 <h2>The run</h2>{numbers}
 <h2>Task success over training (Figure 4, left)</h2>{_img(figs[0] if figs else None)}
 <h2>Training schedule (Figure 4, right)</h2>{_img(figs[1] if len(figs) > 1 else None)}

@@ -14,8 +14,11 @@ Confidence is split by a union bound (Bonferroni), documented here once:
   P(L_{s*} > sigma_c(s*)) <= alpha / N, so each per-state one-sided
   Clopper-Pearson bound L_s uses the subsystem's confidence 1 - alpha / N and
   the subsystem's bound is min_s L_s.
-Each estimate uses fresh rollouts, so a bound is valid for the policy it was
-computed for; the ICRL loop reports the guarantee of its last estimates.
+Each estimate uses fresh rollouts, so a bound is valid, on its own, for the
+policy it was computed for.  A loop that re-estimates and stops when a bound
+clears a threshold looks at its data many times, so the ICRL loop certifies
+only through `vcrl.verify.certify` (alpha spent across attempts, fresh
+rollouts each); its working estimates here decide what to train.
 """
 
 from __future__ import annotations
