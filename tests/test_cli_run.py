@@ -9,13 +9,17 @@ process (an escaping exception fails the test); a few run as real processes.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import pytest
 from test_icrl_common import (
     DATA,
+    REPO,
     ROUTES,
     TWO_ROOMS,
     check_run,
+    cli_env,
     main_inprocess,
     read_summary,
     run_vcrl,
@@ -102,8 +106,8 @@ def test_bad_config_values(tmp_path, config, needle):
 @pytest.mark.parametrize(
     ("text", "needle"),
     [
-        ("loop: {n_train: [", "cannot read config file"),
-        ("\x00\x01binary", "cannot read config file"),
+        ("loop: {n_train: [", "not valid YAML at line 1, column 18"),
+        ("\x00\x01binary", "unacceptable character #x0000"),
         (None, "config file not found"),
     ],
 )
@@ -119,8 +123,8 @@ def test_unreadable_config_files(tmp_path, text, needle):
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
-        (["--seed", "-1"], "seed must be a non-negative integer"),
-        (["--seed", "abc"], "invalid int value"),
+        (["--seed", "-1"], "--seed: must be at least 0, got -1"),
+        (["--seed", "abc"], "--seed: expected an integer, got 'abc'"),
         (["--delta", "1.5"], "delta"),
         (["--delta", "nan"], "delta"),
         (["--trainer", "sac"], "invalid choice"),
@@ -337,3 +341,112 @@ def test_tight_layout_file_is_valid():
 
     lay = load_layout(DATA / "two-rooms-tight.yaml")
     assert [c.horizon for c in lay.subsystems] == [6, 6, 13, 10]
+
+
+# ---------------------------------------------------------------- the error contract, numbers and start-up
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["verify", "DIR", "--rollouts", "0"], "--rollouts: must be at least 1, got 0"),
+        (["verify", "DIR", "--rollouts", "-5"], "--rollouts: must be at least 1, got -5"),
+        (["verify", "DIR", "--seed", "-1"], "--seed: must be at least 0"),
+        (["run", "labyrinth", "--seed", "1.5"], "--seed: expected an integer, got '1.5'"),
+        (["run", "labyrinth", "--delta", "1.5"], "--delta: must lie in [0, 1], got 1.5"),
+        (["run", "labyrinth", "--tile-size", "0"], "--tile-size: must be at least 1"),
+        (["plan", "labyrinth", "--delta", "nan"], "--delta: must lie in [0, 1], got nan"),
+        (["baseline", "monolithic", "labyrinth", "--max-steps", "0"], "--max-steps: must be at least 1"),
+        (["plan", "labyrinth", "--parametric"], "--parametric needs --prism FILE"),
+    ],
+)
+def test_numeric_flags_are_validated(tmp_path, args, needle):
+    args = [str(tmp_path) if a == "DIR" else a for a in args]
+    before = snapshot(tmp_path)
+    rc, out, err = main_inprocess(*args)
+    assert_one_line_error(rc, out, err, needle)
+    assert snapshot(tmp_path) == before
+
+
+def test_yaml_errors_name_their_line(tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("loop:\n\tn_train: 5\n")  # a tab: not valid YAML
+    rc, out, err = main_inprocess("run", TWO_ROOMS, "--config", cfg, "--out", tmp_path / "r")
+    assert_one_line_error(rc, out, err, str(cfg), "line 2, column 1", "'\\t'")
+    assert not (tmp_path / "r").exists()
+
+
+def test_unknown_ppo_key_suggests_the_nearest(tmp_path):
+    cfg = write_yaml(tmp_path / "c.yaml", {"ppo": {"n_envz": 3}})
+    rc, out, err = main_inprocess("run", TWO_ROOMS, "--config", cfg, "--out", tmp_path / "r")
+    assert_one_line_error(rc, out, err, "unknown ppo parameters: n_envz (did you mean n_envs?)")
+
+
+def test_an_impossible_out_directory_gives_exactly_one_line(tmp_path):
+    rc, out, err = main_inprocess("run", TWO_ROOMS, "--trainer", "optimal", "--out", "/proc/vcrl-cannot-be-here")
+    assert_one_line_error(rc, out, err, "cannot create the run directory /proc/vcrl-cannot-be-here")
+
+
+def test_records_are_written_readable_by_others(tmp_path):
+    cfg = write_yaml(
+        tmp_path / "c.yaml", {"loop": {"n_train": 1000, "n_max": 2000, "rollouts": 10, "estimate_rollouts": 10}}
+    )
+    out = tmp_path / "r"
+    rc, _, err = main_inprocess("run", TWO_ROOMS, "--trainer", "optimal", "--config", cfg, "--out", out, "--no-report")
+    assert rc == 0, err
+    files = [p for p in out.rglob("*") if p.is_file()]
+    assert files and {oct(p.stat().st_mode & 0o777) for p in files} == {"0o644"}
+
+
+def test_python_dash_m_vcrl_and_a_light_start(tmp_path):
+    """`python -m vcrl` works, and --version / --help import none of the library's heavy parts."""
+    r = subprocess.run(
+        [sys.executable, "-m", "vcrl", "--version"], capture_output=True, text=True, env=cli_env(), cwd=REPO
+    )
+    assert r.returncode == 0 and r.stdout.strip().startswith("vcrl ")
+    probe = (
+        "import sys\nfrom vcrl.cli import main\n"
+        "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "print(sorted(m for m in ('numpy', 'scipy', 'yaml', 'jax', 'rich', 'vcrl.spec') if m in sys.modules))"
+    )
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=cli_env(), cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_progress_lines_announce_caps_and_replans_and_never_wrap(tmp_path):
+    cfg = write_yaml(
+        tmp_path / "c.yaml",
+        {
+            "loop": {
+                "n_train": 10_000,
+                "n_max": 20_000,
+                "capability_bounds": False,
+                "rollouts": 20,
+                "estimate_rollouts": 20,
+            }
+        },
+    )
+    rc, _, err = main_inprocess(
+        "run",
+        TWO_ROOMS,
+        "--trainer",
+        "optimal",
+        "--delta",
+        "1e-6",
+        "--config",
+        cfg,
+        "--out",
+        tmp_path / "r",
+        "--no-report",
+    )
+    assert rc == 0, err
+    lines = err.splitlines()
+    # off a terminal every line is one whole event: nothing wrapped at 80 columns
+    kinds = ("vcrl run: ", "iteration ", "capped: ", "replanned: ", "certification attempt ")
+    assert all(line.startswith(kinds) for line in lines), [x for x in lines if not x.startswith(kinds)]
+    assert any(len(line) > 80 for line in lines)
+    assert "capped: c after 20,000 steps at " in err and "it is not trained again" in err
+    assert "replanned: route c-d -> a-b" in err
+    first = next(x for x in lines if x.startswith("iteration   1"))
+    assert "route -  " in first  # nothing is certified yet: no route is shown as if it were

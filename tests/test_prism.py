@@ -90,3 +90,55 @@ def test_awkward_names_give_valid_identifiers():
 def test_initial_class_is_goal():
     h = build_hlm(spec_from_dict(spec_dict([sub("a", ["g"], ["g"])], initial="g")))
     assert storm_pmax(to_prism(h, [0.0])) == 1.0
+
+
+# ---------------------------------------------------------------- every branch, so edits mean what they say
+
+
+def _set_constants(text: str, h, p) -> str:
+    """Edit the exported file as a user would: change each `const double p_... = v;` to a new value."""
+    import re
+
+    for ident, v in zip(_idents(h), p, strict=True):
+        text, n = re.subn(rf"const double p_{ident}( = [^;]*)?;", f"const double p_{ident} = {float(v)!r};", text)
+        assert n == 1, ident
+    return text
+
+
+def _idents(h):
+    from vcrl.hlm.prism import _identifiers
+
+    return _identifiers(h.names)
+
+
+def test_storm_agrees_on_exported_and_edited_files_of_random_hlms():
+    """200 random HLMs, p with 0s and 1s: Storm on the export equals max_reach, and so does Storm on the file
+    after its constants are edited to other values (0s and 1s included)."""
+    rng = np.random.default_rng(2024)
+    for seed in range(200):
+        spec = random_spec(int(rng.integers(2, 12)), seed=9000 + seed, p_back=0.3, p_dead=0.2, p_shared=0.3)
+        h = build_hlm(spec)
+        p, q = random_p(rng, h.n_subsystems), random_p(rng, h.n_subsystems)
+        text = to_prism(h, p)
+        assert storm_pmax(text) == pytest.approx(max_reach(h, p).value, abs=1e-9), seed
+        assert storm_pmax(_set_constants(text, h, q)) == pytest.approx(max_reach(h, q).value, abs=1e-9), seed
+
+
+def test_the_issue_example_edit_c4(labyrinth):
+    """Exported with c0 = 0 and everything else 1, then edited to c4 = 0.5 and the rest 0.99: the right route
+    (0.99^5 = 0.951) must be in the file; dropping 0/1 branches used to leave Storm at 0.485."""
+    h = build_hlm(labyrinth)
+    text = to_prism(h, {n: 1.0 for n in h.names} | {"c0": 0.0})
+    q = [0.5 if n == "c4" else 0.99 for n in h.names]
+    assert storm_pmax(_set_constants(text, h, q)) == pytest.approx(0.99**5, abs=1e-12)
+
+
+def test_parametric_export_leaves_the_constants_open(labyrinth):
+    h = build_hlm(labyrinth)
+    text = to_prism(h, parametric=True)
+    import re
+
+    assert len(re.findall(r"^const double p_\w+;", text, re.M)) == h.n_subsystems
+    assert " = " not in "".join(line for line in text.splitlines() if line.startswith("const"))
+    q = np.linspace(0.9, 0.99, h.n_subsystems)
+    assert storm_pmax(_set_constants(text, h, q)) == pytest.approx(max_reach(h, q).value, abs=1e-12)

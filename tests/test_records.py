@@ -164,3 +164,17 @@ def test_train_csv_has_one_row_per_ppo_update(tmp_path):
         assert 0.0 <= float(r["clip_fraction"]) <= 1.0
         assert float(r["entropy"]) <= math.log(3) + 1e-6  # three actions
         assert float(r["approx_kl"]) >= -1e-6  # (r - 1) - log r >= 0
+
+
+def test_a_runs_config_yaml_is_accepted_by_config_and_reproduces_the_run(optimal_run, tmp_path):
+    from test_icrl_common import assert_same_run
+
+    src, _ = optimal_run
+    loop = yaml.safe_load((src / "config.yaml").read_text())["loop"]
+    assert loop["delta"] == 0.1 and loop["budget"] == 12 * SMALL_LOOP["n_max"]  # resolved, not null
+    out = tmp_path / "again"
+    rc, stdout, stderr = main_inprocess(
+        "run", TWO_ROOMS, "--trainer", "optimal", "--out", out, "--config", src / "config.yaml", "--json", "--no-report"
+    )
+    assert rc == 0, stderr
+    assert_same_run(src, out)

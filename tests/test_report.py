@@ -139,3 +139,5 @@ def test_report_of_a_run_killed_before_its_first_iteration(tmp_path):
     table1 = html.split("(Table 1)", 1)[1].split("</table>", 1)[0]
     assert table1.count("<tr>") == 1  # the header only: no refinement yet
     assert "<td>guaranteed success (Theorem 1)</td><td>-</td>" in html  # no number is made up
+    # it says what state the run is in, rather than "None"
+    assert ": running or interrupted after 0 iterations</h1>" in html and "None" not in html.split("</h1>")[0]

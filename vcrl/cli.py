@@ -35,6 +35,42 @@ def write_atomic(path: str | Path, text: str) -> None:
         raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
+def _console(stderr: bool = False):
+    """A rich console; off a terminal, plain lines that never wrap (rich would wrap and truncate at 80 columns)."""
+    from rich.console import Console
+
+    stream = sys.stderr if stderr else sys.stdout
+    if stream.isatty():
+        return Console(stderr=stderr)
+    return Console(stderr=stderr, width=240, soft_wrap=True, highlight=False)
+
+
+def _integer(low: int):
+    """An argparse type: an integer >= `low` (so 0 or -5 rollouts are refused, not silently replaced)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        return value
+
+    return parse
+
+
+def _probability(text: str) -> float:
+    """An argparse type: a probability in [0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value <= 1.0:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"must lie in [0, 1], got {text}")
+    return value
+
+
 def print_json(obj, indent: int | None = 2) -> None:
     from vcrl import jsonio
 
@@ -45,7 +81,6 @@ def print_json(obj, indent: int | None = 2) -> None:
 
 
 def cmd_plan(args) -> int:
-    from rich.console import Console
     from rich.table import Table
 
     from vcrl.hlm import build_hlm
@@ -62,9 +97,11 @@ def cmd_plan(args) -> int:
     spec = load_spec(args.spec, delta=args.delta)
     hlm = build_hlm(spec)
     result = decompose(hlm, Reach.from_delta(spec.task.delta), solver=args.solver)
+    if args.parametric and not args.prism:
+        raise UsageError("--parametric needs --prism FILE")
     if args.prism:
         p = result.requirements if result.feasible else {c.name: c.estimate for c in spec.subsystems}
-        write_atomic(args.prism, to_prism(hlm, p))
+        write_atomic(args.prism, to_prism(hlm, p, parametric=args.parametric))
 
     out = result.to_dict()
     out["delta"] = spec.task.delta
@@ -74,7 +111,7 @@ def cmd_plan(args) -> int:
         print_json(out)
         return 0
 
-    console = Console()
+    console = _console()
     table = Table(title=f"Subtask requirements ({result.solver} solver, delta = {spec.task.delta:g})")
     for col in ("subsystem", "estimate", "requirement", "gap", ""):
         table.add_column(col, justify="right" if col in ("estimate", "requirement", "gap") else "left")
@@ -110,7 +147,12 @@ def _progress_printer(console):
     """Turn loop events into one stderr line per iteration (the progress display)."""
 
     def on_event(ev: dict) -> None:
-        if ev["event"] == "train":
+        if ev["event"] == "start":  # the run directory exists: from here on, progress lines
+            c = ev["config"]
+            console.print(
+                f"vcrl run: {c['layout']['name']}, seed {c['loop']['seed']}, trainer {c['trainer']}, output {ev['out']}"
+            )
+        elif ev["event"] == "train":
             console.print(
                 f"[dim]iteration {ev['iteration']}: training {ev['subsystem']} for {ev['steps']} steps "
                 f"(requirement {ev['requirement']:.4f})[/]"
@@ -121,10 +163,19 @@ def _progress_printer(console):
             sub = r["subsystems"][r["trained"]]
             console.print(
                 f"iteration {r['iteration']:>3}  {r['trained']:<5} exact {sub['exact'] if sub['exact'] is not None else float('nan'):.4f}"
-                f"  steps {r['total_steps']:>9,}  {sps:>8,.0f} steps/s  route {'-'.join(r['route']) or '-'}"
+                f"  steps {r['total_steps']:>9,}  {sps:>8,.0f} steps/s"
+                # a route only once it is worth something: an all-zero system has no route to speak of
+                f"  route {'-'.join(r['route']) if r['planned_success'] > 0 else '-'}"
                 f"  guaranteed {r['guaranteed_success']:.4f}  planned {r['planned_success']:.4f}"
                 f"  predicted {r['predicted_success']:.4f}  empirical {r['empirical_success']['mean']:.3f}"
             )
+        elif ev["event"] == "capped":
+            console.print(
+                f"capped: {ev['subsystem']} after {ev['steps']:,} steps at {ev['value']:.4f} "
+                f"(requirement {ev['requirement']:.4f}); it is not trained again"
+            )
+        elif ev["event"] == "replan":
+            console.print(f"replanned: route {'-'.join(ev['before'])} -> {'-'.join(ev['after'])}")
         elif ev["event"] == "certification":
             a = ev["attempt"]
             console.print(
@@ -174,11 +225,10 @@ def _print_summary(console, out: dict, rundir) -> None:
 
 
 def cmd_run(args) -> int:
-    from rich.console import Console
 
     from vcrl import experiment
 
-    console = Console(stderr=True)
+    console = _console(stderr=True)
     if args.resume:
         if args.layout is not None:
             raise UsageError("give either a layout or --resume DIR, not both")
@@ -199,9 +249,6 @@ def cmd_run(args) -> int:
         from vcrl.rundir import RunDir
 
         RunDir.check_new(out)  # before the first progress line: bad input gets exactly one line on stderr
-        console.print(
-            f"vcrl run: {config['layout']['name']}, seed {config['loop']['seed']}, trainer {config['trainer']}, output {out}"
-        )
         summary, rundir = experiment.run(config, out, _progress_printer(console))
     if not args.no_report:
         from vcrl.report import write_report
@@ -210,7 +257,7 @@ def cmd_run(args) -> int:
     if args.json:
         print_json(summary)
     else:
-        _print_summary(Console(), summary, rundir)
+        _print_summary(_console(), summary, rundir)
     return 0
 
 
@@ -225,7 +272,6 @@ def cmd_report(args) -> int:
 
 
 def cmd_verify(args) -> int:
-    from rich.console import Console
     from rich.table import Table
 
     from vcrl import experiment
@@ -248,7 +294,7 @@ def cmd_verify(args) -> int:
             f(s["lower_bound"]),
             str(s["rollouts"]),
         )
-    con = Console()
+    con = _console()
     con.print(table)
     con.print(
         f"route {' -> '.join(out['route']) or '-'}: guaranteed {out['guaranteed_success']:.4f} ({out['guarantee']}), "
@@ -266,11 +312,10 @@ def cmd_verify(args) -> int:
 
 
 def cmd_baseline(args) -> int:
-    from rich.console import Console
 
     from vcrl import experiment
 
-    console = Console(stderr=True)
+    console = _console(stderr=True)
 
     def on_event(ev):
         console.print(f"monolithic PPO: {ev['steps']:>11,} steps, exact task success {ev['success']:.4f}")
@@ -281,7 +326,7 @@ def cmd_baseline(args) -> int:
     if args.json:
         print_json(out)
     else:
-        Console().print(
+        _console().print(
             f"monolithic PPO on {args.layout}: {out['status']} after {out['total_steps']:,} steps, "
             f"exact success {out['exact_success']:.4f} (required {1 - out['delta']:.4f}), {out['wall_time_s']:.1f} s"
         )
@@ -311,17 +356,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     plan = sub.add_parser("plan", help="decompose a task specification into subtask requirements")
     plan.add_argument("spec", help="a YAML or JSON spec file, or a built-in name (labyrinth)")
-    plan.add_argument("--delta", type=float, help="allowed failure probability (overrides the spec)")
+    plan.add_argument("--delta", type=_probability, help="allowed failure probability (overrides the spec)")
     plan.add_argument("--solver", choices=["exact", "scip", "gurobi"], default="exact")
     plan.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    plan.add_argument("--prism", metavar="FILE", help="write the HLM as a PRISM model")
+    plan.add_argument("--prism", metavar="FILE", help="write the HLM as a PRISM model (p_c = the requirements)")
+    plan.add_argument(
+        "--parametric", action="store_true", help="with --prism: leave every p_c undefined (Storm's parametric engine)"
+    )
     plan.set_defaults(func=cmd_plan)
 
     run = sub.add_parser("run", help="run ICRL (Algorithm 1) on a labyrinth layout")
     run.add_argument("layout", nargs="?", help="a layout file, or a built-in layout (labyrinth, labyrinth-pixels)")
-    run.add_argument("--seed", type=int, help="random seed (default 0)")
+    run.add_argument("--seed", type=_integer(0), help="random seed (default 0)")
     run.add_argument("--out", help="run directory (default runs/<layout>-seed<N>-<time>)")
-    run.add_argument("--delta", type=float, help="allowed failure probability (default: the layout's)")
+    run.add_argument("--delta", type=_probability, help="allowed failure probability (default: the layout's)")
     run.add_argument("--config", help="YAML file with trainer, ppo and loop parameters")
     run.add_argument("--trainer", choices=["ppo", "optimal"], help="ppo (default) or the value-iteration oracle")
     run.add_argument(
@@ -331,7 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--tile-size",
-        type=int,
+        type=_integer(1),
         metavar="N",
         help="pixels per cell of the egocentric view (implies --observation pixels)",
     )
@@ -346,8 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ver = sub.add_parser("verify", help="re-check a run's saved policies without training")
     ver.add_argument("dir")
-    ver.add_argument("--rollouts", type=int, help="rollouts per subsystem (default: the run's)")
-    ver.add_argument("--seed", type=int, help="seed of the fresh rollouts")
+    ver.add_argument("--rollouts", type=_integer(1), help="rollouts per subsystem (default: the run's)")
+    ver.add_argument("--seed", type=_integer(0), help="seed of the fresh rollouts")
     ver.add_argument("--json", action="store_true")
     ver.set_defaults(func=cmd_verify)
 
@@ -355,9 +403,9 @@ def build_parser() -> argparse.ArgumentParser:
     base_sub = base.add_subparsers(dest="baseline", required=True, parser_class=_Parser)
     mono = base_sub.add_parser("monolithic", help="one PPO policy from the initial state to the target")
     mono.add_argument("layout")
-    mono.add_argument("--max-steps", type=int, default=30_000_000)
-    mono.add_argument("--seed", type=int, default=0)
-    mono.add_argument("--delta", type=float)
+    mono.add_argument("--max-steps", type=_integer(1), default=30_000_000)
+    mono.add_argument("--seed", type=_integer(0), default=0)
+    mono.add_argument("--delta", type=_probability)
     mono.add_argument("--config", help="YAML file with ppo and loop parameters")
     mono.add_argument("--json", action="store_true")
     mono.set_defaults(func=cmd_baseline)
@@ -372,7 +420,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def _error_types() -> tuple[type[BaseException], ...]:
+    """The exceptions that mean bad input (one line, exit 2), imported only once a command runs."""
     from vcrl.spec import SpecError
 
     errors: tuple[type[BaseException], ...] = (UsageError, SpecError)
@@ -384,8 +433,21 @@ def main(argv: list[str] | None = None) -> int:
         errors += (ConfigError, RunDirError, PolicyFileError)
     except ImportError:  # the learning extras are missing: plan still works
         pass
+    return errors
+
+
+def main(argv: list[str] | None = None) -> int:
     try:
+        # parse first: --help and --version answer before any of the library is imported
         args = build_parser().parse_args(argv)
+        errors = _error_types()
+    except UsageError as exc:
+        print(f"vcrl: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vcrl: interrupted", file=sys.stderr)
+        return 130
+    try:
         return args.func(args)
     except errors as exc:
         print(f"vcrl: error: {exc}", file=sys.stderr)

@@ -52,12 +52,17 @@ def load_config(path: str | Path | None) -> dict:
         data = yamlio.load(Path(path).read_text())
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML at {yamlio.describe(exc)}") from None
+    except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"cannot read config file {path}: {type(exc).__name__}") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: the config must be a mapping with sections {', '.join(sorted(CONFIG_SECTIONS))}")
+    if "schema_version" in data and "layout" in data:  # a run's own config.yaml: reuse its settings
+        data = {k: v for k, v in data.items() if k in CONFIG_SECTIONS}
+        data["env"] = {k: v for k, v in (data.get("env") or {}).items() if v is not None}
     try:
         check_keys(data, CONFIG_SECTIONS, "config sections")
     except ValueError as exc:
@@ -137,7 +142,9 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         "trainer": trainer,
         "env": env,
         "ppo": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(ppo).items()},
-        "loop": asdict(icrl),
+        # every resolved value: the task's delta and the default budget are written out, not left null
+        "loop": asdict(icrl)
+        | {"delta": icrl.delta if icrl.delta is not None else lay.delta, "budget": icrl.total_budget},
     }
 
 
@@ -161,6 +168,8 @@ def default_out(config: dict) -> Path:
 def run(config: dict, out: Path, on_event=None) -> tuple[dict, RunDir]:
     """Start a new run in `out`."""
     rundir = RunDir.create(out, config)
+    if on_event is not None:
+        on_event({"event": "start", "out": str(out), "config": config})
     backend, icrl_cfg = build(config)
     loop = ICRL(backend, icrl_cfg, rundir, on_event)
     state = loop.run()

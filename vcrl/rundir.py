@@ -116,7 +116,7 @@ class RunDir:
         try:
             data = yamlio.load(self._text("config.yaml"))
         except yaml.YAMLError as exc:
-            raise RunDirError(f"cannot read {p}: {type(exc).__name__}") from None
+            raise RunDirError(f"cannot read {p}: not valid YAML at {yamlio.describe(exc)}") from None
         if not isinstance(data, dict):
             raise RunDirError(f"{p} is not a run configuration")
         return check_version(data, p)

@@ -343,7 +343,5 @@ def load_spec(name_or_path: str | Path, delta: float | None = None) -> Spec:
     try:
         data = yamlio.load(text)
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise SpecFormatError(f"{path} is not valid YAML/JSON{where}") from None
+        raise SpecFormatError(f"{path} is not valid YAML/JSON at {yamlio.describe(exc)}") from None
     return spec_from_dict(data, delta=delta)

@@ -23,6 +23,15 @@ Loader.add_implicit_resolver(
 )
 
 
+def describe(exc: yaml.YAMLError) -> str:
+    """Where and what a YAML error is, for a one-line message: "line 3, column 1: found character '\\t' ..."."""
+    mark = getattr(exc, "problem_mark", None)
+    if mark is None:  # a ReaderError (bytes that are not text): its own message says where
+        return " ".join(str(exc).split())
+    problem = getattr(exc, "problem", None) or type(exc).__name__
+    return f"line {mark.line + 1}, column {mark.column + 1}: {problem}"
+
+
 def load(text: str):
     """Parse YAML text safely (as yaml.safe_load), with YAML 1.2's exponent floats."""
     return yaml.load(text, Loader=Loader)

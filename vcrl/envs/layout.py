@@ -463,7 +463,5 @@ def load_layout(name_or_path: str | Path | Layout) -> Layout:
     try:
         data = yamlio.load(text)
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise LayoutError(f"{source}: not valid YAML{at}") from None
+        raise LayoutError(f"{source}: not valid YAML at {yamlio.describe(exc)}") from None
     return layout_from_dict(data, source=source)

@@ -26,31 +26,32 @@ def _comment(text: str) -> str:
     return re.sub(r"[\r\n\x0b\x0c\x1c-\x1e\x85\u2028\u2029]", " ", text)
 
 
-def to_prism(hlm: HLM, p) -> str:
-    """The HLM as a PRISM `mdp` with p fixed; labels "goal" and "fail"; check `Pmax=? [F "goal"]`.
+def to_prism(hlm: HLM, p=None, *, parametric: bool = False) -> str:
+    """The HLM as a PRISM `mdp`; labels "goal" and "fail"; check `Pmax=? [F "goal"]`.
 
     Each subsystem is an action label; its command moves to succ(c) with p_c
-    and to the failure state with 1 - p_c (Section 4.1).
+    and to the failure state with 1 - p_c (Section 4.1).  Both branches are
+    always written, even when p_c is 0 or 1, so that editing a constant in
+    the file gives the model of the edited value.  With `parametric` the
+    constants are left undefined (`const double p_c;`), for Storm's
+    parametric engine or for `-const` on the command line; `p` is then unused.
     """
-    p = hlm.params(p)
     idents = _identifiers(hlm.names)
+    values = None if parametric else hlm.params(p)
     n = hlm.n_states
     lines = [
         "// High-level model exported by vcrl; states are HLM classes, actions are subsystems.",
         "mdp",
         "",
     ]
-    for ident, name, value in zip(idents, hlm.names, p, strict=True):
-        lines.append(f"const double p_{ident} = {float(value)!r}; // {_comment(name)}")
+    for k, (ident, name) in enumerate(zip(idents, hlm.names, strict=True)):
+        value = "" if values is None else f" = {float(values[k])!r}"
+        lines.append(f"const double p_{ident}{value}; // {_comment(name)}")
     lines += ["", "module hlm", f"  s : [0..{n - 1}] init {hlm.initial};"]
     for s, k, t in hlm.edges():
-        ident, value = idents[k], float(p[k])
-        branches = []
-        if value > 0:
-            branches.append(f"p_{ident} : (s'={t})")
-        if value < 1:
-            branches.append(f"(1 - p_{ident}) : (s'={hlm.fail})")
-        lines.append(f"  [{ident}] s={s} -> {' + '.join(branches)}; // {_comment(hlm.states[s].label)}")
+        ident = idents[k]
+        update = f"p_{ident} : (s'={t}) + (1 - p_{ident}) : (s'={hlm.fail})"
+        lines.append(f"  [{ident}] s={s} -> {update}; // {_comment(hlm.states[s].label)}")
     lines += [
         f"  [] s={hlm.goal} -> (s'={hlm.goal});",
         f"  [] s={hlm.fail} -> (s'={hlm.fail});",

@@ -378,6 +378,11 @@ class ICRL:
             self._estimate(name, state, iteration)
             if rec.steps >= cfg.n_max:
                 rec.capped = True
+                self._emit(
+                    "capped", subsystem=name, steps=rec.steps, value=rec.lower_bound, requirement=dec.requirements[name]
+                )
+            if state.history and state.history[-1]["planned_route"] != list(dec.path):
+                self._emit("replan", before=state.history[-1]["planned_route"], after=list(dec.path))
             record = self._evaluate(state, dec, name, trained, train_time)
             state.iteration += 1
             record["wall_time_s"] = time.perf_counter() - it_start

@@ -193,6 +193,10 @@ def write_report(run_dir: str | Path) -> Path:
     """Write plots/ and a self-contained report.html for a run directory; return the HTML path."""
     run = Path(run_dir)
     config, history, summary = _load(run)
+    # no summary.json yet: the run is still going, or was interrupted before it ended (resume it with --resume)
+    status = (
+        str(summary["status"]) if summary.get("status") else f"running or interrupted after {len(history)} iterations"
+    )
     plots = run / "plots"
     plots.mkdir(exist_ok=True)
     delta = summary.get("delta", config["loop"].get("delta") or 0.05)
@@ -242,7 +246,7 @@ def write_report(run_dir: str | Path) -> Path:
     emp = summary.get("empirical_success") or {}
     numbers = _table(
         [
-            ["status", f"{summary.get('status')} ({summary.get('reason')})"],
+            ["status", f"{status} ({summary.get('reason')})" if summary.get("status") else status],
             ["route", " → ".join(summary.get("path", [])) or "-"],
             ["guaranteed success (Theorem 1)", _fmt(summary.get("guaranteed_success"))],
             ["what is guaranteed", summary.get("guarantee", "-")],
@@ -269,7 +273,7 @@ def write_report(run_dir: str | Path) -> Path:
 <style>body{{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}}
 table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}
 th{{background:#f3f3f3}}td:first-child{{text-align:left}}img{{max-width:100%}}</style></head><body>
-<h1>ICRL on {html.escape(config["layout"]["name"])}: {html.escape(str(summary.get("status")))}</h1>
+<h1>ICRL on {html.escape(config["layout"]["name"])}: {html.escape(status)}</h1>
 <p>{html.escape(_explain(summary))} The predicted success uses point estimates, as the paper does.</p>
 <h2>The run</h2>{numbers}
 <h2>Task success over training (Figure 4, left)</h2>{_img(figs[0] if figs else None)}
