@@ -130,6 +130,14 @@ def test_a_policy_file_of_another_version_is_refused(optimal_run, tmp_path):
     meta = json.loads(bytes(arrays["__meta__"]).decode())
     arrays["__meta__"] = np.frombuffer(json.dumps({**meta, "schema_version": 5}).encode(), dtype=np.uint8)
     np.savez(f, **arrays)
+    # a consistent directory of another version: its checksum in state.json is that of the rewritten file
+    import hashlib
+
+    state = json.loads((run / "state.json").read_text())
+    for rec in state["subsystems"].values():
+        if rec["policy_file"] == f.name:
+            rec["policy_sha256"] = hashlib.sha256(f.read_bytes()).hexdigest()
+    (run / "state.json").write_text(json.dumps(state))
     before = snapshot(run)
     rc, out, err = main_inprocess("verify", run)
     assert_one_line_error(rc, out, err, "schema version 5", f.name)
@@ -178,3 +186,33 @@ def test_a_runs_config_yaml_is_accepted_by_config_and_reproduces_the_run(optimal
     )
     assert rc == 0, stderr
     assert_same_run(src, out)
+
+
+@pytest.mark.parametrize("command", ["verify", "resume"])
+def test_a_checkpoint_whose_fields_do_not_fit_is_refused(optimal_run, tmp_path, command):
+    src, _ = optimal_run
+    run = tmp_path / "bad"
+    shutil.copytree(src, run)
+    state = json.loads((run / "state.json").read_text())
+    state["iteratoin"] = state.pop("iteration")  # right version, wrong fields (a flipped byte in a key)
+    state["status"] = None  # so that --resume has to use the checkpoint
+    (run / "state.json").write_text(json.dumps(state))
+    before = snapshot(run)
+    args = ["verify", run] if command == "verify" else ["run", "--resume", run]
+    rc, out, err = main_inprocess(*args)
+    assert_one_line_error(rc, out, err, "state.json is not a valid checkpoint")
+    assert snapshot(run) == before
+
+
+def test_a_flipped_byte_in_a_policy_file_is_detected(optimal_run, tmp_path):
+    src, _ = optimal_run
+    run = tmp_path / "flip"
+    shutil.copytree(src, run)
+    f = sorted((run / "policies").glob("*.npz"))[0]
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0x01  # one bit, in the middle of a table
+    f.write_bytes(bytes(data))
+    before = snapshot(run)
+    rc, out, err = main_inprocess("verify", run)
+    assert_one_line_error(rc, out, err, f.name, "does not match its checksum in state.json")
+    assert snapshot(run) == before

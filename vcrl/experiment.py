@@ -185,13 +185,23 @@ def resume(out: Path, on_event=None) -> tuple[dict, RunDir]:
     except (KeyError, TypeError) as exc:
         raise RunDirError(f"{out}/config.yaml is incomplete ({exc})") from None
     loop = ICRL(backend, icrl_cfg, rundir, on_event)
-    saved = rundir.state()
-    state = LoopState.from_dict(saved) if saved is not None else None
+    state = _loop_state(rundir)
     rundir.trim_train_log(state.iteration if state is not None else 0)
     if state is not None:
         loop.policies = rundir.load_policies(state, backend)
     state = loop.run(state)
     return finish(loop, state, rundir), rundir
+
+
+def _loop_state(rundir: RunDir) -> LoopState | None:
+    """The checkpoint as a LoopState (None before the first iteration); one line if its fields do not fit."""
+    saved = rundir.state()
+    if saved is None:
+        return None
+    try:
+        return LoopState.from_dict(saved)
+    except (TypeError, KeyError, ValueError, AttributeError) as exc:
+        raise RunDirError(f"{rundir.path / 'state.json'} is not a valid checkpoint ({type(exc).__name__})") from None
 
 
 def finish(loop: ICRL, state: LoopState, rundir: RunDir) -> dict:
@@ -211,10 +221,9 @@ def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> d
     rundir = RunDir.open(out)
     config = rundir.config()
     backend, cfg = build(config)
-    saved = rundir.state()
-    if saved is None:
+    state = _loop_state(rundir)
+    if state is None:
         raise RunDirError(f"{out} has no completed iteration to verify")
-    state = LoopState.from_dict(saved)
     policies = rundir.load_policies(state, backend)
     exact_be = exact_backend(backend)
     # the certificate, recomputed from the attempts' recorded counts alone

@@ -24,6 +24,7 @@ dropped on resume.
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 from pathlib import Path
@@ -168,6 +169,7 @@ class RunDir:
             fname = f"{name}-{rec.steps:010d}.npz"
             backend.save(name, policy, self.policy_dir / fname, {"iteration": state.iteration})
             rec.policy_file = fname
+            rec.policy_sha256 = hashlib.sha256((self.policy_dir / fname).read_bytes()).hexdigest()
         if train_rows:
             self._append_train_rows(train_rows)
         write_atomic(self.path / "state.json", jsonio.dumps(stamp(state.to_dict())))
@@ -207,11 +209,20 @@ class RunDir:
         write_atomic(p, buf.getvalue())
 
     def load_policies(self, state, backend) -> dict:
-        return {
-            name: backend.load(name, self.policy_dir / rec.policy_file)
-            for name, rec in state.subsystems.items()
-            if rec.policy_file is not None
-        }
+        """Every checkpointed policy, each checked against its checksum in state.json before it is loaded."""
+        out = {}
+        for name, rec in state.subsystems.items():
+            if rec.policy_file is None:
+                continue
+            path = self.policy_dir / rec.policy_file
+            try:
+                digest = hashlib.sha256(path.read_bytes()).hexdigest()
+            except OSError as exc:
+                raise RunDirError(f"cannot read {path}: {exc.strerror or type(exc).__name__}") from None
+            if rec.policy_sha256 is not None and digest != rec.policy_sha256:
+                raise RunDirError(f"{path} does not match its checksum in state.json: the file is corrupt")
+            out[name] = backend.load(name, path)
+        return out
 
     def write_json(self, name: str, obj) -> Path:
         """Write a versioned JSON record (summary.json) atomically."""

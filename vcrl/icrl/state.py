@@ -19,6 +19,7 @@ class SubsystemRecord:
     exact_mean: float | None = None
     optimal: float | None = None  # inf_s sigma*_c(s) where the backend knows it
     policy_file: str | None = None
+    policy_sha256: str | None = None  # of the policy file: a flipped byte is detected before loading
 
 
 @dataclass

@@ -75,9 +75,19 @@ def save_policy(
     }
     arrays = {f"leaf_{i:05d}": leaf for i, leaf in enumerate(leaves)}
     arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    write_atomic(path, _npz_bytes(arrays))
+
+
+def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """What `np.savez` writes, but byte for byte reproducible: every member is stamped 1980-01-01 rather than
+    the time of writing, so the same policy gives the same file and the same checksum (state.json)."""
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    write_atomic(path, buf.getvalue())
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as z:
+        for key, arr in arrays.items():
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            with z.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
+    return buf.getvalue()
 
 
 def check_header(meta, where, fmt: str = FORMAT, version: int = SCHEMA_VERSION, what: str = "policy") -> dict:
@@ -120,6 +130,7 @@ def load_policy(path: str | Path, template: Any) -> tuple[Any, dict]:
     paths, leaves = _flatten(template)
     if meta.get("paths") != paths:
         raise PolicyFileError(f"{path} does not fit this trainer: its parameter structure differs")
+    raw = jax.tree_util.tree_leaves(template)
     out = []
     try:
         for i, ref in enumerate(leaves):
@@ -129,7 +140,8 @@ def load_policy(path: str | Path, template: Any) -> tuple[Any, dict]:
                     f"{path} does not fit this trainer: {paths[i]} has shape {arr.shape} {arr.dtype}, "
                     f"expected {ref.shape} {ref.dtype}"
                 )
-            out.append(jnp.asarray(arr))
+            # a NumPy leaf stays NumPy (JAX would make a float64 table float32); the rest become JAX arrays
+            out.append(np.array(arr) if isinstance(raw[i], np.ndarray) else jnp.asarray(arr))
     except (KeyError, ValueError, zipfile.BadZipFile, OSError) as exc:
         if isinstance(exc, PolicyFileError):
             raise
