@@ -216,3 +216,19 @@ def test_a_flipped_byte_in_a_policy_file_is_detected(optimal_run, tmp_path):
     rc, out, err = main_inprocess("verify", run)
     assert_one_line_error(rc, out, err, f.name, "does not match its checksum in state.json")
     assert snapshot(run) == before
+
+
+def test_resume_drops_train_rows_of_an_uncommitted_iteration(optimal_run, tmp_path):
+    """train.csv rows written before a crash, for an iteration whose checkpoint never committed, are dropped."""
+    src, _ = optimal_run
+    run = tmp_path / "trim"
+    shutil.copytree(src, run)
+    last = json.loads((run / "state.json").read_text())["iteration"]
+    (run / "train.csv").write_text(
+        f"iteration,subsystem,update,loss\n{last},a,1,0.5\n{last + 1},b,1,0.25\n{last + 1},b,2,0.125\n"
+    )
+    rc, _, err = main_inprocess("run", "--resume", run, "--no-report")
+    assert rc == 0, err
+    with open(run / "train.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["iteration"], r["update"]) for r in rows] == [(str(last), "1")]

@@ -173,9 +173,9 @@ def _fmt(x) -> str:
     return "-" if x is None else f"{x:.4f}" if isinstance(x, float) else str(x)
 
 
-def _explain(summary: dict) -> str:
+def _explain(statistical: bool, confidence: float) -> str:
     """What the guaranteed success of this run is, honestly (exact, or with a stated confidence)."""
-    if summary.get("confidence") is None:
+    if not statistical:
         return (
             "Guaranteed success is the HLM's reach probability with the exact infimum over entry states of each "
             "subsystem's success, computed on the tabular model; by Theorem 1 it lower-bounds the composed system's "
@@ -183,7 +183,7 @@ def _explain(summary: dict) -> str:
         )
     return (
         "Guaranteed success comes only from a certification attempt on fresh rollouts (one-sided Clopper-Pearson "
-        f"bounds, alpha spent across attempts): it holds with confidence {summary['confidence']:g}. Working values "
+        f"bounds, alpha spent across attempts): it holds with confidence {confidence:g}. Working values "
         "(rollout means minus the certification margin) decide what to train and are not certificates; the "
         "guaranteed curve is 0 until an attempt passes."
     )
@@ -197,6 +197,7 @@ def write_report(run_dir: str | Path) -> Path:
     status = (
         str(summary["status"]) if summary.get("status") else f"running or interrupted after {len(history)} iterations"
     )
+    statistical = config["loop"]["estimator"] == "rollouts"  # from the configuration: a summary may not exist yet
     plots = run / "plots"
     plots.mkdir(exist_ok=True)
     delta = summary.get("delta", config["loop"].get("delta") or 0.05)
@@ -235,7 +236,7 @@ def write_report(run_dir: str | Path) -> Path:
         [
             "subsystem",
             "requirement",
-            "exact inf σ" if summary.get("confidence") is None else "working value",
+            "working value" if statistical else "exact inf σ",
             "point estimate",
             "best possible σ*",
             "σ / σ*",
@@ -274,7 +275,7 @@ def write_report(run_dir: str | Path) -> Path:
 table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}
 th{{background:#f3f3f3}}td:first-child{{text-align:left}}img{{max-width:100%}}</style></head><body>
 <h1>ICRL on {html.escape(config["layout"]["name"])}: {html.escape(status)}</h1>
-<p>{html.escape(_explain(summary))} The predicted success uses point estimates, as the paper does.</p>
+<p>{html.escape(_explain(statistical, config["loop"]["confidence"]))} The predicted success uses point estimates, as the paper does.</p>
 <h2>The run</h2>{numbers}
 <h2>Task success over training (Figure 4, left)</h2>{_img(figs[0] if figs else None)}
 <h2>Training schedule (Figure 4, right)</h2>{_img(figs[1] if len(figs) > 1 else None)}
