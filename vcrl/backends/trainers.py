@@ -46,20 +46,6 @@ def uniform_table(mdp: TabularMDP) -> np.ndarray:
     return np.full((mdp.n_states, mdp.n_actions), 1.0 / mdp.n_actions)
 
 
-def _table_rollouts(
-    mdp: TabularMDP,
-    spec: Spec,
-    name: str,
-    table: np.ndarray,
-    starts: np.ndarray,
-    n_per_start: int,
-    horizon: int,
-    seed: int,
-) -> tuple[np.ndarray, int]:
-    c = spec.subsystem(name)
-    return simulate_subtask(mdp, table, starts, c.exit, horizon, n_per_start, np.random.default_rng(seed))
-
-
 # -- the oracle ------------------------------------------------------------------------------------
 
 
@@ -100,7 +86,9 @@ class OracleTrainer:
     def rollouts(
         self, subsystem: str, state: OracleState, starts: np.ndarray, n_per_start: int, horizon: int, seed: int
     ) -> tuple[np.ndarray, int]:
-        return _table_rollouts(self.mdp, self.spec, subsystem, state.table, starts, n_per_start, horizon, seed)
+        exit_states = self.spec.subsystem(subsystem).exit
+        rng = np.random.default_rng(seed)
+        return simulate_subtask(self.mdp, state.table, starts, exit_states, horizon, n_per_start, rng)
 
     def save(self, subsystem: str, state: OracleState, path: Path, header: dict, extra: dict) -> None:
         save_policy(

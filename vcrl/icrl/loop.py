@@ -207,7 +207,9 @@ class ICRL:
             entry = cert.to_dict() | {"rollouts_per_state": per_state, "steps": est.steps}
             rec = state.subsystems[name]
             if self.exact is not None:  # a free self-check: the bound against the exact value
-                exact = rec.exact if rec.exact is not None else self._exact_infimum(name)
+                # route subsystems have been trained (their working values are > 0), hence estimated exactly
+                assert rec.exact is not None
+                exact = rec.exact
                 entry["exact"] = exact
                 entry["violated"] = bool(cert.bound > exact + 1e-12)
                 state.self_check["bounds"] += 1
@@ -263,11 +265,6 @@ class ICRL:
             record["guaranteed_success"], record["guaranteed_route"] = value, list(route)
         self._emit("certification", attempt=attempt)
         return passed
-
-    def _exact_infimum(self, name: str) -> float:
-        assert self.exact is not None
-        c = self.spec.subsystem(name)
-        return subsystem_success(self.exact.mdp, c, self.exact.table(name, self.policies.get(name))).infimum
 
     # -- verdicts ---------------------------------------------------------------------------
 

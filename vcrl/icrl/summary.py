@@ -7,7 +7,7 @@ from vcrl.icrl.state import LoopState
 from vcrl.spec import Spec
 
 
-def guarantee_statement(state: LoopState, config: ICRLConfig, exact: bool) -> str:
+def guarantee_statement(state: LoopState, config: ICRLConfig) -> str:
     """What `guaranteed_success` means for this run, in one sentence."""
     g = state.history[-1]["guaranteed_success"] if state.history else 0.0
     if config.estimator == "exact":
@@ -68,7 +68,7 @@ def summary(state: LoopState, config: ICRLConfig, spec: Spec, delta: float, exac
         "planned_success": last["planned_success"] if last else 0.0,
         "guaranteed_success": last["guaranteed_success"] if last else 0.0,
         "confidence": config.confidence if statistical else None,
-        "guarantee": guarantee_statement(state, config, exact),
+        "guarantee": guarantee_statement(state, config),
         "certification": (
             {
                 "attempts": state.attempts,
