@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench clean
+.PHONY: run test lint bench readme clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -20,12 +20,17 @@ test: $(STAMP)
 
 # Quality gates (run by .ci/run before the tests): lint, format, types.
 lint: $(STAMP)
-	$(BIN)/ruff check vcrl tests benchmarks
-	$(BIN)/ruff format --check vcrl tests benchmarks
+	$(BIN)/ruff check vcrl tests benchmarks scripts
+	$(BIN)/ruff format --check vcrl tests benchmarks scripts
 	$(BIN)/mypy
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_decomposition.py
+
+# The README's numbers, figures and command reference, regenerated from benchmarks/results/ and the CLI
+# (tests/test_readme.py fails when they drift).
+readme: $(STAMP)
+	$(BIN)/python scripts/readme.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -15,23 +15,22 @@ also runs the monolithic PPO baseline (`vcrl baseline monolithic`, at least
     python benchmarks/bench_icrl.py --seeds 0 1          # two seeds
     python benchmarks/bench_icrl.py --quick              # smoke test: 2 seeds, small N_train / N_max
     python benchmarks/bench_icrl.py --monolithic         # plus one monolithic baseline run (seconds to ~15 min)
+    python benchmarks/bench_icrl.py --seeds 0 --keep benchmarks/results/labyrinth-seed0   # the README figure's records
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
+import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import yaml
+from common import child_env, fmt, run_child, table
 
-REPO = Path(__file__).resolve().parent.parent
 QUICK_LOOP = {"n_train": 10_000, "n_max": 100_000, "rollouts": 100, "estimate_rollouts": 100}
 PAPER_MONOLITHIC_STEPS = 30_000_000
 # The issue's goals for the labyrinth with the paper's settings.
@@ -41,37 +40,6 @@ GOAL_MEDIAN_STEPS = 1_500_000
 GOAL_MAX_STEPS = 3_000_000
 LEFT = ["c0", "c4", "c5", "c9"]
 RIGHT = ["c1", "c3", "c8", "c10", "c11"]
-
-
-def child_env(jax_cache: str | None) -> dict:
-    env = dict(os.environ)
-    env.setdefault("JAX_PLATFORMS", "cpu")
-    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    for k in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
-        env.pop(k, None)
-    if jax_cache:
-        env["JAX_COMPILATION_CACHE_DIR"] = jax_cache
-    return env
-
-
-def run_child(cmd: list[str], stdout: Path, stderr: Path, env: dict, timeout: float | None) -> tuple[int, float, float]:
-    """Run one process; (exit status, wall seconds, peak RSS MiB of that process alone)."""
-    with open(stdout, "w") as fo, open(stderr, "w") as fe:
-        t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=fo, stderr=fe, env=env, cwd=REPO)
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            pid, status, ru = os.wait4(proc.pid, os.WNOHANG)
-            if pid:
-                break
-            if deadline is not None and time.monotonic() > deadline:
-                proc.kill()
-                pid, status, ru = os.wait4(proc.pid, 0)
-                break
-            time.sleep(0.05)
-        wall = time.perf_counter() - t0
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    return proc.returncode, wall, ru.ru_maxrss / 1024.0  # ru_maxrss is in KiB on Linux
 
 
 def read_lines(run: Path) -> list[dict]:
@@ -175,30 +143,12 @@ def run_monolithic(out: Path, args, config: Path | None) -> dict:
 # ---------------------------------------------------------------- output
 
 
-def fmt(x, nd=4) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, bool):
-        return "yes" if x else "NO"
-    if isinstance(x, float):
-        return f"{x:.{nd}f}"
-    if isinstance(x, int):
-        return f"{x:,}"
-    return str(x)
-
-
 def route_name(path: list[str]) -> str:
     if path == LEFT:
         return "left"
     if path == RIGHT:
         return "right"
     return "-".join(path) or "(none)"
-
-
-def table(header: list[str], rows: list[list]) -> str:
-    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(out)
 
 
 def report(rows: list[dict], mono: dict | None, args, quick: bool) -> str:
@@ -379,6 +329,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--timeout", type=float, help="seconds per seed before it is killed (default: none)")
     ap.add_argument("--json", metavar="FILE", help="write the raw rows as JSON")
+    ap.add_argument(
+        "--keep",
+        metavar="DIR",
+        help="copy the first seed's records (config.yaml, iterations.jsonl, summary.json) to DIR: the README's "
+        "figure is drawn from benchmarks/results/labyrinth-seed0 (scripts/readme.py)",
+    )
     args = ap.parse_args(argv)
 
     seeds = args.seeds if args.seeds is not None else ([0, 1] if args.quick else list(range(10)))
@@ -409,6 +365,11 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
             flush=True,
         )
+    if args.keep and rows and rows[0]["status"] != "error":
+        keep = Path(args.keep)
+        keep.mkdir(parents=True, exist_ok=True)
+        for name in ("config.yaml", "iterations.jsonl", "summary.json"):
+            shutil.copyfile(Path(rows[0]["run"]) / name, keep / name)
     mono = None
     if args.monolithic:
         if args.mono_max_steps < PAPER_MONOLITHIC_STEPS:

@@ -29,7 +29,7 @@ from pathlib import Path
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_icrl import REPO, child_env, fmt, run_child
+from common import REPO, child_env, fmt, run_child
 
 VARIANTS = {
     "default": ({}, None, 30_000_000),

@@ -443,8 +443,9 @@ def test_progress_lines_announce_caps_and_replans_and_never_wrap(tmp_path):
     assert rc == 0, err
     lines = err.splitlines()
     # off a terminal every line is one whole event: nothing wrapped at 80 columns
-    kinds = ("vcrl run: ", "iteration ", "capped: ", "replanned: ", "certification attempt ")
+    kinds = ("vcrl run: ", "iteration ", "capped: ", "replanned: ", "certification attempt ", "ended ")
     assert all(line.startswith(kinds) for line in lines), [x for x in lines if not x.startswith(kinds)]
+    assert lines[-1].startswith("ended infeasible after ")  # the end reason is announced
     assert any(len(line) > 80 for line in lines)
     assert "capped: c after 20,000 steps at " in err and "it is not trained again" in err
     assert "replanned: route c-d -> a-b" in err

@@ -142,3 +142,37 @@ def test_parametric_export_leaves_the_constants_open(labyrinth):
     assert " = " not in "".join(line for line in text.splitlines() if line.startswith("const"))
     q = np.linspace(0.9, 0.99, h.n_subsystems)
     assert storm_pmax(_set_constants(text, h, q)) == pytest.approx(max_reach(h, q).value, abs=1e-12)
+
+
+# ---------------------------------------------------------------- a run's certified HLM (report, verify)
+
+
+@pytest.mark.parametrize("estimator", ["exact", "rollouts"])
+def test_a_runs_certified_hlm_gives_its_guarantee_in_storm(tmp_path, estimator):
+    """`vcrl report --prism` and `vcrl verify --prism` export the HLM with the p_c the guarantee rests on:
+    Storm's Pmax on either file is the run's guaranteed success; `--parametric` leaves the p_c open."""
+    import json
+    import re
+
+    from test_icrl_common import TWO_ROOMS, main_inprocess, write_yaml
+
+    cfg = write_yaml(tmp_path / "cfg.yaml", {"loop": {"estimator": estimator}})
+    out = tmp_path / "run"
+    rc, _, err = main_inprocess("run", TWO_ROOMS, "--trainer", "optimal", "--config", cfg, "--out", out, "--no-report")
+    assert rc == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "satisfied" and summary["guaranteed_success"] > 0.9
+    rc, _, err = main_inprocess("report", out, "--prism", tmp_path / "report.prism")
+    assert rc == 0, err
+    assert storm_pmax((tmp_path / "report.prism").read_text()) == pytest.approx(summary["guaranteed_success"], abs=1e-9)
+    rc, text, err = main_inprocess("verify", out, "--prism", tmp_path / "verify.prism", "--json")
+    assert rc == 0, err
+    verified = json.loads(text)
+    assert storm_pmax((tmp_path / "verify.prism").read_text()) == pytest.approx(
+        verified["guaranteed_success"], abs=1e-9
+    )
+    rc, _, err = main_inprocess("verify", out, "--prism", tmp_path / "open.prism", "--parametric", "--json")
+    assert rc == 0, err
+    assert re.findall(r"^const double p_\w+;", (tmp_path / "open.prism").read_text(), re.M)
+    rc, _, err = main_inprocess("report", out, "--parametric")
+    assert rc == 2 and "--parametric needs --prism" in err

@@ -71,6 +71,13 @@ def _probability(text: str) -> float:
     return value
 
 
+def _trainer(text: str) -> str:
+    """An argparse type: ppo, optimal or sb3:ALGO (the algorithm itself is checked with the configuration)."""
+    if text in ("ppo", "optimal") or (text.startswith("sb3:") and len(text) > 4):
+        return text
+    raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose ppo, optimal or sb3:ALGO, e.g. sb3:PPO)")
+
+
 def print_json(obj, indent: int | None = 2) -> None:
     from vcrl import jsonio
 
@@ -90,15 +97,12 @@ def cmd_plan(args) -> int:
     from vcrl.synthesis import decompose
     from vcrl.synthesis.gurobi import available as gurobi_available
 
-    if args.prism is not None and not args.prism.strip():
-        raise UsageError("--prism needs a file name")
+    _check_prism_flags(args)
     if args.solver == "gurobi" and not gurobi_available():
         raise UsageError("the gurobi solver needs gurobipy, which is not installed (pip install 'vcrl[gurobi]')")
     spec = load_spec(args.spec, delta=args.delta)
     hlm = build_hlm(spec)
     result = decompose(hlm, Reach.from_delta(spec.task.delta), solver=args.solver)
-    if args.parametric and not args.prism:
-        raise UsageError("--parametric needs --prism FILE")
     if args.prism:
         p = result.requirements if result.feasible else {c.name: c.estimate for c in spec.subsystems}
         write_atomic(args.prism, to_prism(hlm, p, parametric=args.parametric))
@@ -143,50 +147,6 @@ def cmd_plan(args) -> int:
 # ---------------------------------------------------------------- run
 
 
-def _progress_printer(console):
-    """Turn loop events into one stderr line per iteration (the progress display)."""
-
-    def on_event(ev: dict) -> None:
-        if ev["event"] == "start":  # the run directory exists: from here on, progress lines
-            c = ev["config"]
-            console.print(
-                f"vcrl run: {c['layout']['name']}, seed {c['loop']['seed']}, trainer {c['trainer']}, output {ev['out']}"
-            )
-        elif ev["event"] == "train":
-            console.print(
-                f"[dim]iteration {ev['iteration']}: training {ev['subsystem']} for {ev['steps']} steps "
-                f"(requirement {ev['requirement']:.4f})[/]"
-            )
-        elif ev["event"] == "iteration":
-            r = ev["record"]
-            sps = r.get("train_steps_per_s") or 0.0
-            sub = r["subsystems"][r["trained"]]
-            console.print(
-                f"iteration {r['iteration']:>3}  {r['trained']:<5} exact {sub['exact'] if sub['exact'] is not None else float('nan'):.4f}"
-                f"  steps {r['total_steps']:>9,}  {sps:>8,.0f} steps/s"
-                # a route only once it is worth something: an all-zero system has no route to speak of
-                f"  route {'-'.join(r['route']) if r['planned_success'] > 0 else '-'}"
-                f"  guaranteed {r['guaranteed_success']:.4f}  planned {r['planned_success']:.4f}"
-                f"  predicted {r['predicted_success']:.4f}  empirical {r['empirical_success']['mean']:.3f}"
-            )
-        elif ev["event"] == "capped":
-            console.print(
-                f"capped: {ev['subsystem']} after {ev['steps']:,} steps at {ev['value']:.4f} "
-                f"(requirement {ev['requirement']:.4f}); it is not trained again"
-            )
-        elif ev["event"] == "replan":
-            console.print(f"replanned: route {'-'.join(ev['before'])} -> {'-'.join(ev['after'])}")
-        elif ev["event"] == "certification":
-            a = ev["attempt"]
-            console.print(
-                f"certification attempt {a['attempt']} on {'-'.join(a['route'])}: "
-                f"{'passed' if a['passed'] else 'failed'}, certified {a['value']:.4f} from "
-                f"{a['steps']:,} fresh rollout steps (alpha {a['alpha']:.3g}, {a['alpha_spent']:.3g} spent)"
-            )
-
-    return on_event
-
-
 def _print_summary(console, out: dict, rundir) -> None:
     from rich.table import Table
 
@@ -227,6 +187,7 @@ def _print_summary(console, out: dict, rundir) -> None:
 def cmd_run(args) -> int:
 
     from vcrl import experiment
+    from vcrl.progress import progress
 
     console = _console(stderr=True)
     if args.resume:
@@ -239,7 +200,8 @@ def cmd_run(args) -> int:
         ]
         if fixed:  # a resumed run keeps its recorded configuration, or it would not end as the original
             raise UsageError(f"--resume continues the run as recorded in its config.yaml; drop {', '.join(fixed)}")
-        summary, rundir = experiment.resume(Path(args.resume), _progress_printer(console))
+        with progress(console) as on_event:
+            summary, rundir = experiment.resume(Path(args.resume), on_event)
     else:
         if args.layout is None:
             raise UsageError("a layout is needed (e.g. 'labyrinth'), or --resume DIR")
@@ -249,7 +211,8 @@ def cmd_run(args) -> int:
         from vcrl.rundir import RunDir
 
         RunDir.check_new(out)  # before the first progress line: bad input gets exactly one line on stderr
-        summary, rundir = experiment.run(config, out, _progress_printer(console))
+        with progress(console) as on_event:
+            summary, rundir = experiment.run(config, out, on_event)
     if not args.no_report:
         from vcrl.report import write_report
 
@@ -261,11 +224,30 @@ def cmd_run(args) -> int:
     return 0
 
 
+def _check_prism_flags(args) -> None:
+    if args.prism is not None and not args.prism.strip():
+        raise UsageError("--prism needs a file name")
+    if args.parametric and not args.prism:
+        raise UsageError("--parametric needs --prism FILE")
+
+
+def _write_certified_prism(args, hlm, values: dict, basis: str) -> None:
+    """The run's certified HLM as PRISM: Storm's Pmax on it is the run's guaranteed success."""
+    from vcrl.hlm.prism import to_prism
+
+    write_atomic(args.prism, to_prism(hlm, values, parametric=args.parametric, note=f"a run's certified HLM; {basis}"))
+
+
 def cmd_report(args) -> int:
     from vcrl.report import write_report
     from vcrl.rundir import RunDir
 
+    _check_prism_flags(args)
     run = RunDir.open(args.dir)
+    if args.prism:
+        from vcrl.experiment import certified_model
+
+        _write_certified_prism(args, *certified_model(run.path))
     path = write_report(run.path)
     print(path)
     return 0
@@ -276,7 +258,11 @@ def cmd_verify(args) -> int:
 
     from vcrl import experiment
 
+    _check_prism_flags(args)
     out = experiment.verify(Path(args.dir), args.rollouts, args.seed)
+    if args.prism:  # the recorded model with the p_c that verify recomputed
+        hlm, _, basis = experiment.certified_model(Path(args.dir))
+        _write_certified_prism(args, hlm, out["certified_values"], basis + ", recomputed by vcrl verify")
     if args.json:
         print_json(out)
         return 0
@@ -346,6 +332,28 @@ def cmd_export_mdp(args) -> int:
     return 0
 
 
+def cmd_env_show(args) -> int:
+    """The layout's map with each subsystem's entry and exit cells, as text (and with --png as a picture)."""
+    from vcrl.atomic import write_atomic as write_bytes
+    from vcrl.envs.layout import load_layout
+    from vcrl.report.maps import layout_png, render_layout
+
+    if args.png is not None and not args.png.strip():
+        raise UsageError("--png needs a file name")
+    layout = load_layout(args.layout)
+    if args.png:  # written before anything is printed: a failure leaves one line on stderr and nothing else
+        path = Path(args.png)
+        if path.is_dir():
+            raise UsageError(f"cannot write {path}: it is a directory")
+        data = layout_png(layout)
+        try:
+            write_bytes(path, data)
+        except OSError as exc:
+            raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
+    sys.stdout.write(render_layout(layout))
+    return 0
+
+
 # ---------------------------------------------------------------- entry point
 
 
@@ -356,8 +364,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     plan = sub.add_parser("plan", help="decompose a task specification into subtask requirements")
     plan.add_argument("spec", help="a YAML or JSON spec file, or a built-in name (labyrinth)")
-    plan.add_argument("--delta", type=_probability, help="allowed failure probability (overrides the spec)")
-    plan.add_argument("--solver", choices=["exact", "scip", "gurobi"], default="exact")
+    plan.add_argument(
+        "--delta", type=_probability, metavar="D", help="allowed failure probability (overrides the spec)"
+    )
+    plan.add_argument(
+        "--solver",
+        choices=["exact", "scip", "gurobi"],
+        default="exact",
+        help="exact: vcrl's proven branch and bound (default); scip or gurobi: the bilinear program as written",
+    )
     plan.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     plan.add_argument("--prism", metavar="FILE", help="write the HLM as a PRISM model (p_c = the requirements)")
     plan.add_argument(
@@ -365,13 +380,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     plan.set_defaults(func=cmd_plan)
 
-    run = sub.add_parser("run", help="run ICRL (Algorithm 1) on a labyrinth layout")
-    run.add_argument("layout", nargs="?", help="a layout file, or a built-in layout (labyrinth, labyrinth-pixels)")
+    run = sub.add_parser("run", help="run ICRL (Algorithm 1) on a labyrinth layout or a system file")
+    run.add_argument(
+        "layout", nargs="?", help="a layout or system file, or a built-in layout (labyrinth, labyrinth-pixels)"
+    )
     run.add_argument("--seed", type=_integer(0), help="random seed (default 0)")
-    run.add_argument("--out", help="run directory (default runs/<layout>-seed<N>-<time>)")
-    run.add_argument("--delta", type=_probability, help="allowed failure probability (default: the layout's)")
-    run.add_argument("--config", help="YAML file with trainer, ppo and loop parameters")
-    run.add_argument("--trainer", choices=["ppo", "optimal"], help="ppo (default) or the value-iteration oracle")
+    run.add_argument("--out", metavar="DIR", help="run directory (default runs/<layout>-seed<N>-<time>)")
+    run.add_argument(
+        "--delta", type=_probability, metavar="D", help="allowed failure probability (default: the layout's)"
+    )
+    run.add_argument("--config", metavar="FILE", help="YAML file with trainer, env, ppo and loop parameters")
+    run.add_argument(
+        "--trainer",
+        type=_trainer,
+        metavar="TRAINER",
+        help="ppo (default), optimal (the value-iteration oracle) or sb3:ALGO, a Stable-Baselines3 algorithm "
+        "with discrete actions (sb3:PPO, sb3:A2C, sb3:DQN; settings in the config's sb3 section; extra vcrl[sb3])",
+    )
     run.add_argument(
         "--observation",
         choices=["index", "xyd", "pixels"],
@@ -389,25 +414,33 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=cmd_run)
 
     rep = sub.add_parser("report", help="write report.html for a run directory")
-    rep.add_argument("dir")
+    rep.add_argument("dir", help="a run directory")
+    rep.add_argument("--prism", metavar="FILE", help="also write the run's certified HLM as a PRISM model")
+    rep.add_argument("--parametric", action="store_true", help="with --prism: leave every p_c undefined")
     rep.set_defaults(func=cmd_report)
 
     ver = sub.add_parser("verify", help="re-check a run's saved policies without training")
-    ver.add_argument("dir")
-    ver.add_argument("--rollouts", type=_integer(1), help="rollouts per subsystem (default: the run's)")
-    ver.add_argument("--seed", type=_integer(0), help="seed of the fresh rollouts")
-    ver.add_argument("--json", action="store_true")
+    ver.add_argument("dir", help="a run directory")
+    ver.add_argument(
+        "--rollouts", type=_integer(1), metavar="N", help="fresh rollouts per subsystem (default: the run's)"
+    )
+    ver.add_argument("--seed", type=_integer(0), metavar="N", help="seed of the fresh rollouts (default: the run's)")
+    ver.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    ver.add_argument("--prism", metavar="FILE", help="write the certified HLM (recomputed p_c) as a PRISM model")
+    ver.add_argument("--parametric", action="store_true", help="with --prism: leave every p_c undefined")
     ver.set_defaults(func=cmd_verify)
 
     base = sub.add_parser("baseline", help="baselines to compare ICRL against")
     base_sub = base.add_subparsers(dest="baseline", required=True, parser_class=_Parser)
     mono = base_sub.add_parser("monolithic", help="one PPO policy from the initial state to the target")
-    mono.add_argument("layout")
-    mono.add_argument("--max-steps", type=_integer(1), default=30_000_000)
-    mono.add_argument("--seed", type=_integer(0), default=0)
-    mono.add_argument("--delta", type=_probability)
-    mono.add_argument("--config", help="YAML file with ppo and loop parameters")
-    mono.add_argument("--json", action="store_true")
+    mono.add_argument("layout", help="labyrinth, or a layout file")
+    mono.add_argument(
+        "--max-steps", type=_integer(1), default=30_000_000, metavar="N", help="step bound (default 30,000,000)"
+    )
+    mono.add_argument("--seed", type=_integer(0), default=0, metavar="N", help="random seed (default 0)")
+    mono.add_argument("--delta", type=_probability, metavar="D", help="allowed failure probability")
+    mono.add_argument("--config", metavar="FILE", help="YAML file with ppo and loop parameters")
+    mono.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     mono.set_defaults(func=cmd_baseline)
 
     env = sub.add_parser("env", help="environment tools")
@@ -417,6 +450,10 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--json", action="store_true", help="print the JSON object on stdout")
     exp.add_argument("--prism", metavar="FILE", help="write the MDP in the PRISM language")
     exp.set_defaults(func=cmd_export_mdp)
+    show = env_sub.add_parser("show", help="the layout's map with each subsystem's entry and exit cells")
+    show.add_argument("layout", help="labyrinth, or a layout file")
+    show.add_argument("--png", metavar="FILE", help="also write the map as a PNG picture")
+    show.set_defaults(func=cmd_env_show)
     return parser
 
 
@@ -437,24 +474,128 @@ def _error_types() -> tuple[type[BaseException], ...]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command: exit status 0, 2 for bad input (one line on stderr), 130 for Ctrl-C.
+
+    With `argv` None, in the main thread, main runs as the process itself (the `vcrl` script, `python -m
+    vcrl`) and ends it with os._exit (below); with a list of arguments it returns the status (in-process use).
+    """
+    import threading
+
+    def command() -> int:
+        try:
+            # parse first: --help and --version answer before any of the library is imported
+            args = build_parser().parse_args(argv)
+            errors = _error_types()
+        except UsageError as exc:
+            print(f"vcrl: error: {exc}", file=sys.stderr)
+            return 2
+        try:
+            return args.func(args)
+        except errors as exc:
+            print(f"vcrl: error: {exc}", file=sys.stderr)
+            return 2
+
+    if argv is not None or threading.current_thread() is not threading.main_thread():
+        try:
+            return command()
+        except KeyboardInterrupt:
+            print("vcrl: interrupted", file=sys.stderr)
+            return 130
+
+    # Ctrl-C as a process (issue 13).  Python's own SIGINT handling failed in four ways: (1) `vcrl verify` of a
+    # PPO run ended in a segmentation fault (exit 139) when the Ctrl-C came while XLA compiled a policy network:
+    # backend.compile_and_load returns early on a pending signal while XLA's compile threads go on, the
+    # KeyboardInterrupt unwound cleanly to "vcrl: interrupted", and the interpreter's teardown then destroyed the
+    # XLA client under those threads (faulthandler: a crash in C++ with "<no Python frame>" left); (2) the
+    # KeyboardInterrupt is raised at whatever bytecode runs, also in JAX's gc callback (_xla_gc_callback) or a
+    # __del__, where Python prints "Exception ignored ... Traceback" and drops it: the command went on and exited
+    # 0; (3) raised in __set_name__ while a class is made (an import of scipy), it became a RuntimeError and a
+    # traceback, and while numpy is imported an ImportError; (4) raised while jaxlib's C++ extension initialises
+    # (its module code imports Python modules), nanobind turns it into a C++ exception where none may pass:
+    # std::terminate, an abort (exit 134), and once a segmentation fault.  So: SIGINT raises KeyboardInterrupt in
+    # the main thread while the command runs (the atomic writes' cleanup runs as it unwinds: nothing is
+    # half-written), except inside an import, where it waits until the import is done; one that Python drops is
+    # delivered again; whatever escapes after a Ctrl-C counts as the interruption; and the process always ends
+    # with os._exit after flushing stdout and stderr (the libraries' atexit handlers run first unless
+    # interrupted), never through the interpreter's teardown, where SIGINT would kill it or be lost.  A Ctrl-C
+    # after the command's work is only noted: the status is 130 all the same.
+    import _thread
+    import atexit
+    import os
+    import signal
+
+    interrupted = finished = False
+    main_thread = threading.main_thread().ident
+    later: list[threading.Timer] = []
+
+    def deliver_again() -> None:  # a real signal to the main thread, which also ends a wait it is in (EINTR)
+        later.clear()
+        if hasattr(signal, "pthread_kill") and main_thread is not None:
+            signal.pthread_kill(main_thread, signal.SIGINT)
+        else:
+            _thread.interrupt_main()
+
+    def deliver_later() -> None:  # in 20 ms, from another thread: by then Python is out of where it was
+        if not finished and not later:
+            later.append(threading.Timer(0.02, deliver_again))
+            later[0].daemon = True
+            later[0].start()
+
+    def importing(frame) -> bool:
+        while frame is not None:
+            if frame.f_code.co_filename.startswith("<frozen importlib"):
+                return True
+            frame = frame.f_back
+        return False
+
+    def on_sigint(signum, frame) -> None:
+        nonlocal interrupted
+        interrupted = True
+        if finished:
+            return
+        if importing(frame):  # raised in a module's code, it would abort jaxlib or become an ImportError: wait
+            deliver_later()
+            return
+        raise KeyboardInterrupt
+
+    python_hook = sys.unraisablehook
+
+    def unraisable(info) -> None:
+        if info.exc_type is not None and issubclass(info.exc_type, KeyboardInterrupt):  # discarded: deliver again
+            deliver_later()
+            return
+        python_hook(info)
+
+    signal.signal(signal.SIGINT, on_sigint)
+    sys.unraisablehook = unraisable
+    status = 130
     try:
-        # parse first: --help and --version answer before any of the library is imported
-        args = build_parser().parse_args(argv)
-        errors = _error_types()
-    except UsageError as exc:
-        print(f"vcrl: error: {exc}", file=sys.stderr)
-        return 2
+        try:
+            status = command()
+        finally:
+            finished = True
     except KeyboardInterrupt:
+        pass
+    except BaseException:
+        # Python turns a KeyboardInterrupt into another exception in places, e.g. RuntimeError("Error calling
+        # __set_name__ ...") when it comes while a class is made during an import (seen in scipy, under `plan`):
+        # after a Ctrl-C, whatever escapes is the interruption's doing
+        if not interrupted:
+            raise
+    if not interrupted:
+        atexit._run_exitfuncs()  # the libraries' exit handlers (logging, JAX), as a normal exit would run them
+    if hasattr(signal, "pthread_sigmask"):  # from here a Ctrl-C stays pending, and is seen in time
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        interrupted = signal.SIGINT in signal.sigpending() or interrupted
+    if interrupted:
+        status = 130
         print("vcrl: interrupted", file=sys.stderr)
-        return 130
-    try:
-        return args.func(args)
-    except errors as exc:
-        print(f"vcrl: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("vcrl: interrupted", file=sys.stderr)
-        return 130
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more can be said
+            pass
+    os._exit(status)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -26,7 +26,7 @@ class ConfigError(ValueError):
     """A configuration file or value is invalid."""
 
 
-CONFIG_SECTIONS = {"trainer", "env", "ppo", "loop"}
+CONFIG_SECTIONS = {"trainer", "env", "ppo", "loop", "sb3"}
 ENV_KEYS = {"observation", "pixels"}
 #: Built-in run names that stand for a layout plus settings (`vcrl run labyrinth-pixels`): the paper's
 #: Section 6.2, the labyrinth seen through egocentric images (vcrl.envs.pixels) with the Nature CNN.
@@ -45,7 +45,8 @@ def with_env(user: dict, observation: str | None = None, tile_size: int | None =
 
 
 def load_config(path: str | Path | None) -> dict:
-    """A user configuration: {trainer: ppo|optimal, env: {observation}, ppo: {PPOConfig fields}, loop: {ICRLConfig fields}}."""
+    """A user configuration: {trainer: ppo|optimal|sb3:ALGORITHM, env: {observation}, ppo: {PPOConfig fields},
+    sb3: {RL Zoo-style hyperparameters of the SB3 algorithm}, loop: {ICRLConfig fields}}."""
     if path is None:
         return {}
     try:
@@ -67,8 +68,8 @@ def load_config(path: str | Path | None) -> dict:
         check_keys(data, CONFIG_SECTIONS, "config sections")
     except ValueError as exc:
         raise ConfigError(f"{path}: {exc}") from None
-    for sec in ("env", "ppo", "loop"):
-        if sec in data and not isinstance(data[sec], dict):
+    for sec in ("env", "ppo", "loop", "sb3"):
+        if sec in data and data[sec] is not None and not isinstance(data[sec], dict):
             raise ConfigError(f"{path}: '{sec}' must be a mapping")
     return data
 
@@ -76,13 +77,25 @@ def load_config(path: str | Path | None) -> dict:
 def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trainer: str | None = None) -> dict:
     """The fully resolved configuration, validated by building every part once."""
     from vcrl.envs.layout import load_layout, resolve_layout_path
+    from vcrl.envs.system import is_system_text, load_system
     from vcrl.learn.ppo import PPOConfig
 
     preset = None
     if str(layout) in PRESETS and not Path(layout).exists():
         preset, (layout, defaults) = str(layout), PRESETS[str(layout)]
         user = {**defaults, **user, **{k: {**v, **user.get(k, {})} for k, v in defaults.items()}}
-    lay = load_layout(layout)
+    try:  # unreadable or binary files are load_layout's to report
+        text = resolve_layout_path(layout).read_text() if Path(layout).is_file() else None
+    except (OSError, UnicodeDecodeError):
+        text = None
+    if text is not None and is_system_text(text):  # a third-party environment described by a system file
+        system = load_system(layout)
+        description = {"name": system.name, "source": system.source, "text": text, "kind": "system"}
+        default_delta = system.spec.task.delta
+    else:
+        lay = load_layout(layout)
+        description = {"name": lay.name, "source": lay.source, "text": resolve_layout_path(layout).read_text()}
+        default_delta = lay.delta
     loop = dict(user.get("loop", {}))
     if seed is not None:
         loop["seed"] = seed
@@ -100,8 +113,10 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"invalid ppo parameter: {exc}") from None
     trainer = trainer or user.get("trainer", "ppo")
-    if trainer not in ("ppo", "optimal"):
-        raise ConfigError(f"unknown trainer '{trainer}': choose ppo or optimal")
+    from vcrl.backends.trainers import resolve_sb3, sb3_algorithm
+
+    if trainer not in ("ppo", "optimal") and sb3_algorithm(trainer) is None:
+        raise ConfigError(f"unknown trainer '{trainer}': choose ppo, optimal or sb3:ALGORITHM (e.g. sb3:PPO)")
     from vcrl.backends import OBSERVATIONS
 
     env = {"observation": "index", **user.get("env", {})}
@@ -109,6 +124,8 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         check_keys(env, ENV_KEYS, "env parameters")
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    if description.get("kind") == "system" and env["observation"] != "index":
+        raise ConfigError("a system's policies observe the model's state index: env observation must be index")
     if env["observation"] not in OBSERVATIONS:
         raise ConfigError(f"unknown observation {env['observation']!r}: choose one of {', '.join(OBSERVATIONS)}")
     if env["observation"] == "pixels":
@@ -126,8 +143,21 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         raise ConfigError("env 'pixels' settings need env observation: pixels")
     elif ppo.network == "cnn":
         raise ConfigError("ppo network 'cnn' needs image observations (env observation: pixels)")
+    sb3 = None  # an sb3:ALGORITHM trainer's hyperparameters, every one written out
+    if sb3_algorithm(trainer) is not None:
+        if description.get("kind") == "system":
+            raise ConfigError(f"trainer {trainer} runs on layouts (MiniGrid); a system trains with ppo or optimal")
+        try:
+            sb3 = resolve_sb3(lay, trainer, user.get("sb3"), env["observation"])
+        except (ImportError, TypeError, ValueError) as exc:
+            raise ConfigError(" ".join(str(exc).split())) from None
+    elif user.get("sb3") is not None:
+        raise ConfigError(
+            f"the sb3 section sets Stable-Baselines3 hyperparameters: it needs trainer sb3:ALGORITHM, not {trainer}"
+        )
     versions: dict[str, str | None] = {}
-    for pkg in ("numpy", "scipy", "jax", "jaxlib", "flax", "optax", "minigrid", "gymnasium", "pyscipopt"):
+    extra_pkgs = ("stable-baselines3", "torch") if sb3 is not None else ()
+    for pkg in ("numpy", "scipy", "jax", "jaxlib", "flax", "optax", "minigrid", "gymnasium", "pyscipopt", *extra_pkgs):
         try:
             versions[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
@@ -138,13 +168,14 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         "versions": versions,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "preset": preset,
-        "layout": {"name": lay.name, "source": lay.source, "text": resolve_layout_path(layout).read_text()},
+        "layout": description,
         "trainer": trainer,
         "env": env,
         "ppo": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(ppo).items()},
+        **({"sb3": sb3} if sb3 is not None else {}),
         # every resolved value: the task's delta and the default budget are written out, not left null
         "loop": asdict(icrl)
-        | {"delta": icrl.delta if icrl.delta is not None else lay.delta, "budget": icrl.total_budget},
+        | {"delta": icrl.delta if icrl.delta is not None else default_delta, "budget": icrl.total_budget},
     }
 
 
@@ -153,11 +184,43 @@ def build(config: dict):
     from vcrl.backends import LabyrinthBackend
     from vcrl.envs.layout import layout_from_dict
 
-    lay = layout_from_dict(yamlio.load(config["layout"]["text"]), source=config["layout"]["source"])
     ppo = dict(config["ppo"])
     ppo["hidden"] = tuple(ppo["hidden"])
-    backend = LabyrinthBackend(lay, trainer=config["trainer"], ppo=ppo, **config.get("env", {}))
+    if config["layout"].get("kind") == "system":
+        from vcrl.backends.tabular import tabular_backend
+        from vcrl.envs.system import system_from_text
+
+        system = system_from_text(config["layout"]["text"], config["layout"]["source"])
+        if (config.get("env") or {}).get("observation", "index") != "index":
+            raise ConfigError("a system's policies observe the model's state index: env observation must be index")
+        return tabular_backend(system.mdp, system.spec, config["trainer"], ppo), ICRLConfig(**config["loop"])
+    lay = layout_from_dict(yamlio.load(config["layout"]["text"]), source=config["layout"]["source"])
+    backend = LabyrinthBackend(lay, trainer=config["trainer"], ppo=ppo, sb3=config.get("sb3"), **config.get("env", {}))
     return backend, ICRLConfig(**config["loop"])
+
+
+def rebuild(rundir: RunDir):
+    """`build` for a recorded run: a config.yaml that no longer builds (a layout, PPO or loop setting that
+    vcrl refuses) gives one line naming it."""
+    config = rundir.config()  # its own checks first (RunDirError)
+    try:
+        return build(config)
+    except (KeyError, TypeError, ValueError, IndexError, yaml.YAMLError) as exc:  # LayoutError is a ValueError
+        raise RunDirError(
+            f"{rundir.path / 'config.yaml'} does not describe a run this vcrl can rebuild: {' '.join(str(exc).split())}"
+        ) from None
+
+
+def described_spec(config: dict):
+    """The task specification of a resolved configuration's layout or system file (no backend is built)."""
+    from vcrl.envs.layout import layout_from_dict
+
+    text, source = config["layout"]["text"], config["layout"]["source"]
+    if config["layout"].get("kind") == "system":
+        from vcrl.envs.system import system_from_text
+
+        return system_from_text(text, source).spec
+    return layout_from_dict(yamlio.load(text), source=source).spec()
 
 
 def default_out(config: dict) -> Path:
@@ -179,21 +242,17 @@ def run(config: dict, out: Path, on_event=None) -> tuple[dict, RunDir]:
 def resume(out: Path, on_event=None) -> tuple[dict, RunDir]:
     """Continue the run in `out` from its last complete iteration."""
     rundir = RunDir.open(out)
-    config = rundir.config()
-    try:
-        backend, icrl_cfg = build(config)
-    except (KeyError, TypeError) as exc:
-        raise RunDirError(f"{out}/config.yaml is incomplete ({exc})") from None
+    backend, icrl_cfg = rebuild(rundir)
     loop = ICRL(backend, icrl_cfg, rundir, on_event)
-    state = _loop_state(rundir)
-    rundir.trim_train_log(state.iteration if state is not None else 0)
+    state = loop_state(rundir)
+    rundir.trim_train_log(state.iteration if state is not None else 0, backend.spec.names)
     if state is not None:
         loop.policies = rundir.load_policies(state, backend)
     state = loop.run(state)
     return finish(loop, state, rundir), rundir
 
 
-def _loop_state(rundir: RunDir) -> LoopState | None:
+def loop_state(rundir: RunDir) -> LoopState | None:
     """The checkpoint as a LoopState (None before the first iteration); one line if its fields do not fit."""
     saved = rundir.state()
     if saved is None:
@@ -205,7 +264,9 @@ def _loop_state(rundir: RunDir) -> LoopState | None:
 
 
 def finish(loop: ICRL, state: LoopState, rundir: RunDir) -> dict:
-    out = stamp(summary(state, loop.config, loop.spec, loop.delta, Capability.EXACT in loop.backend.capabilities))
+    exact = Capability.EXACT in loop.backend.capabilities
+    policy = loop.backend.policy  # the certified policy: its trainer and kind
+    out = stamp(summary(state, loop.config, loop.spec, loop.delta, exact, policy=policy))
     rundir.write_json("summary.json", out)
     return out
 
@@ -213,15 +274,14 @@ def finish(loop: ICRL, state: LoopState, rundir: RunDir) -> dict:
 def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> dict:
     """Re-check a run without training: its recorded certificate, exact sigma where the backend is exact,
     and a separate check on fresh rollouts (which grants nothing: it is one more look at the data)."""
-    from vcrl.icrl import certificate_value, derive_seed, planned
+    from vcrl.icrl import certificate_value, certified_values, derive_seed, planned
     from vcrl.icrl.backend import exact_backend
     from vcrl.verify import composite_success, subsystem_success
     from vcrl.verify.estimate import subsystem_confidence
 
     rundir = RunDir.open(out)
-    config = rundir.config()
-    backend, cfg = build(config)
-    state = _loop_state(rundir)
+    backend, cfg = rebuild(rundir)
+    state = loop_state(rundir)
     if state is None:
         raise RunDirError(f"{out} has no completed iteration to verify")
     policies = rundir.load_policies(state, backend)
@@ -275,6 +335,8 @@ def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> d
         if exact_mode
         else f"with confidence {cfg.confidence:g} (recomputed from the recorded certification rollouts)",
         "recorded_certificate": recorded,
+        # the p_c behind guaranteed_success (recomputed exact infima, or the passing attempt's bounds)
+        "certified_values": certified_values(backend.spec, state, not exact_mode),
         "exact_success": exact_value,
         "fresh_check": {
             "what": "fresh rollouts drawn by vcrl verify: a separate check, not part of the run's certificate",
@@ -286,6 +348,32 @@ def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> d
         "theorem1_holds": exact_value is None or exact_value >= guaranteed - 1e-9,
         "subsystems": subs,
     }
+
+
+def certified_model(out: Path) -> tuple[Any, dict[str, float], str]:
+    """A run's certified HLM from its records alone (no policy is loaded): the HLM, the p_c behind its
+    guaranteed success, and a sentence saying what they rest on."""
+    from vcrl.hlm import build_hlm
+    from vcrl.icrl import certified_values
+
+    rundir = RunDir.open(out)
+    config = rundir.config()
+    state = loop_state(rundir)
+    if state is None:
+        raise RunDirError(f"{out} has no completed iteration: nothing is certified yet")
+    try:
+        spec = described_spec(config)
+        statistical = config["loop"]["estimator"] == "rollouts"
+        confidence = float(config["loop"]["confidence"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RunDirError(f"{out}/config.yaml is incomplete ({exc})") from None
+    values = certified_values(spec, state, statistical)
+    basis = (
+        f"p_c: Clopper-Pearson bounds of the passing certification attempt, confidence {confidence:g} for the run"
+        if statistical
+        else "p_c: exact infima over entry states of each policy's success (tabular model)"
+    )
+    return build_hlm(spec), values, basis
 
 
 def monolithic(layout: str, user: dict, seed: int, max_steps: int, delta: float | None, on_event=None) -> dict:

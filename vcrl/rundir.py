@@ -4,14 +4,18 @@
     state.json         the checkpoint: loop state after the last complete iteration
     iterations.jsonl   one JSON line per iteration
     train.csv          the learner's diagnostics, one row per update (PPO: losses, approx_kl, ...)
-    policies/          policy checkpoints, <subsystem>-<steps>.npz
+    policies/          policy checkpoints, <subsystem>-<steps>.npz (sb3 trainers: .json, the sidecar of a .zip)
     summary.json       the outcome
     plots/, report.html
 
 config.yaml, state.json, every line of iterations.jsonl and summary.json
 carry `schema_version` (RUN_SCHEMA_VERSION; their JSON Schemas are in
 docs/schemas/).  A record of another version, or one written before records
-were versioned, is refused with one line (RunDirError), never misread.
+were versioned, is refused with one line (RunDirError), never misread; so is
+a truncated or corrupted one: every reader checks its record's fields (the
+schemas' shapes, in plain Python) and its agreement with the others (steps
+that add up, the layout's subsystems, the summary against the iterations),
+and a policy file is checked against its sha256 in state.json.
 
 Every write goes to a temporary file that is then renamed, so a crash at any
 moment (SIGKILL included) leaves the previous complete iteration intact.
@@ -27,6 +31,8 @@ import csv
 import hashlib
 import io
 import json
+import math
+from collections.abc import Callable, Collection
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +66,539 @@ def check_version(record: Any, where: Path | str) -> dict:
             + f"; this vcrl {__version__} reads version {RUN_SCHEMA_VERSION}: rerun it, or use the vcrl that wrote it"
         )
     return {k: v for k, v in record.items() if k != "schema_version"}
+
+
+# ---------------------------------------------------------------- the records' shapes
+#
+# What docs/schemas/*.schema.json document, checked in plain Python when a record is read (jsonschema is a test
+# dependency only), and a little stricter where a reader depends on it: numbers are finite, probabilities lie in
+# [0, 1], confidences in (0, 1), a file name is a plain name.  The tests validate real records against the JSON
+# Schemas, and the fuzz test (tests/test_robustness.py) checks that whatever they refuse is refused here too.
+
+
+class _Invalid(Exception):
+    """A field of a record is missing, unknown, or not of its documented type (reported as RunDirError)."""
+
+
+Check = Callable[[Any, str], None]
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _at(where: str, key: Any) -> str:
+    return f"{where}.{key}" if where else str(key)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _int(low: int = 0) -> Check:
+    def check(v: Any, where: str) -> None:
+        if not _is_int(v) or v < low:
+            raise _Invalid(f"{where} must be an integer >= {low}, got {_show(v)}")
+
+    return check
+
+
+def _number(low: float = -math.inf, high: float = math.inf, open_ends: bool = False) -> Check:
+    """A finite number in [low, high] ((low, high) with `open_ends`)."""
+
+    def check(v: Any, where: str) -> None:
+        inside = _is_number(v) and ((low < v < high) if open_ends else (low <= v <= high))
+        if not inside:
+            span = "" if (low, high) == (-math.inf, math.inf) else f" in {'(' if open_ends else '['}{low:g}, {high:g}"
+            span += (")" if open_ends else "]") if span else ""
+            raise _Invalid(f"{where} must be a finite number{span}, got {_show(v)}")
+
+    return check
+
+
+def _string(v: Any, where: str) -> None:
+    if not isinstance(v, str):
+        raise _Invalid(f"{where} must be a string, got {_show(v)}")
+
+
+def _text(v: Any, where: str) -> None:
+    if not isinstance(v, str) or not v:
+        raise _Invalid(f"{where} must be a non-empty string, got {_show(v)}")
+
+
+def _boolean(v: Any, where: str) -> None:
+    if not isinstance(v, bool):
+        raise _Invalid(f"{where} must be true or false, got {_show(v)}")
+
+
+def _one_of(*values: Any) -> Check:
+    def check(v: Any, where: str) -> None:
+        if not any(v == x and type(v) is type(x) for x in values):
+            raise _Invalid(f"{where} must be one of {', '.join(map(json.dumps, values))}, got {_show(v)}")
+
+    return check
+
+
+class _OrNull:
+    """null, or what `inner` accepts."""
+
+    def __init__(self, inner: Check):
+        self.inner = inner
+
+    def __call__(self, v: Any, where: str) -> None:
+        if v is not None:
+            self.inner(v, where)
+
+
+class _List:
+    """A list, each item checked by `inner`."""
+
+    def __init__(self, inner: Check):
+        self.inner = inner
+
+    def __call__(self, v: Any, where: str) -> None:
+        if not isinstance(v, list):
+            raise _Invalid(f"{where} must be a list, got {_show(v)}")
+        for i, x in enumerate(v):
+            self.inner(x, f"{where}[{i}]")
+
+
+class _Mapping:
+    """An object with any (string) keys, each value checked by `inner` (None: any value)."""
+
+    def __init__(self, inner: Check | None = None):
+        self.inner = inner
+
+    def __call__(self, v: Any, where: str) -> None:
+        if not isinstance(v, dict) or not all(isinstance(k, str) for k in v):
+            raise _Invalid(f"{where or 'the record'} must be a mapping with string keys, got {_show(v)}")
+        if self.inner is not None:
+            for k, x in v.items():
+                self.inner(x, _at(where, k))
+
+
+class _Fields:
+    """An object with exactly these fields (`optional` ones may be absent); `then(v, where)` checks across fields.
+    `required` and `optional` are kept so that a test can hold them against docs/schemas."""
+
+    def __init__(self, required: dict[str, Check], optional: dict[str, Check] | None = None, then=None):
+        self.required, self.optional, self.then = required, optional or {}, then
+        self.known = {**self.required, **self.optional}
+
+    def __call__(self, v: Any, where: str) -> None:
+        if not isinstance(v, dict):
+            raise _Invalid(f"{where or 'the record'} must be a mapping, got {_show(v)}")
+        for k in v:
+            if k not in self.known:
+                raise _Invalid(f"{where or 'the record'} has an unknown field {_show(k)}")
+        for k in self.required:
+            if k not in v:
+                raise _Invalid(f"{where or 'the record'} lacks the field '{k}'")
+        for k, x in v.items():
+            self.known[k](x, _at(where, k))
+        if self.then is not None:
+            self.then(v, where)
+
+
+def _file_name(v: Any, where: str) -> None:
+    if not isinstance(v, str) or not v or "/" in v or "\\" in v or v.startswith(".") or "\x00" in v:
+        raise _Invalid(f"{where} must be a plain file name, got {_show(v)}")
+
+
+def _sha256(v: Any, where: str) -> None:
+    if not isinstance(v, str) or len(v) != 64 or any(c not in "0123456789abcdef" for c in v):
+        raise _Invalid(f"{where} must be a sha256 digest (64 hexadecimal digits), got {_show(v)}")
+
+
+def _counts_fit(successes: str, trials: str):
+    def then(v: dict, where: str) -> None:
+        k, n = v[successes], v[trials]
+        if isinstance(k, list):
+            if len(k) != len(n) or any(a > b for a, b in zip(k, n)):
+                raise _Invalid(f"{_at(where, successes)} must be no more than {_at(where, trials)}, entry by entry")
+        elif k > n:
+            raise _Invalid(f"{_at(where, successes)} ({k}) exceeds {_at(where, trials)} ({n})")
+
+    return then
+
+
+_COUNT = _int(0)
+_POSITIVE = _int(1)
+_NUMBER = _number()
+_UNIT = _number(0.0, 1.0)
+_PROB = _number(0.0, 1.000000001)  # a probability computed in float64 may round just above 1
+_PROB_OR_NULL = _OrNull(_PROB)
+_CONFIDENCE = _number(0.0, 1.0, open_ends=True)
+_ROUTE = _List(_text)
+_SELF_CHECK = _Fields({"bounds": _COUNT, "violations": _COUNT})
+_EMPIRICAL = _Fields({"mean": _PROB, "lower": _PROB, "upper": _PROB, "rollouts": _POSITIVE})
+_SUBSYSTEM: dict[str, Check] = {
+    "steps": _COUNT,
+    "capped": _boolean,
+    "lower_bound": _PROB,
+    "estimate": _UNIT,
+    "exact": _PROB_OR_NULL,
+    "exact_mean": _PROB_OR_NULL,
+    "optimal": _PROB_OR_NULL,
+    "policy_file": _OrNull(_file_name),
+    "policy_sha256": _OrNull(_sha256),
+}
+_CERTIFICATE = _Fields(
+    {
+        "successes": _List(_COUNT),
+        "trials": _List(_POSITIVE),
+        "confidence": _CONFIDENCE,
+        "requirement": _NUMBER,
+        "bound": _UNIT,
+        "rollouts_per_state": _POSITIVE,
+        "steps": _COUNT,
+    },
+    {"exact": _OrNull(_NUMBER), "violated": _boolean},
+    then=_counts_fit("successes", "trials"),
+)
+_ATTEMPT = _Fields(
+    {
+        "attempt": _POSITIVE,
+        "alpha": _CONFIDENCE,
+        "route": _ROUTE,
+        "subsystems": _Mapping(_CERTIFICATE),
+        "steps": _COUNT,
+        "alpha_spent": _UNIT,
+        "value": _PROB,
+        "passed": _boolean,
+        "margin": _NUMBER,
+        "requirements": _Mapping(_NUMBER),
+    },
+    {
+        "end_to_end": _Fields(
+            {
+                "successes": _COUNT,
+                "rollouts": _POSITIVE,
+                "confidence": _CONFIDENCE,
+                "route": _ROUTE,
+                "steps": _COUNT,
+            },
+            then=_counts_fit("successes", "rollouts"),
+        ),
+        "hlm_value_conditional": _NUMBER,
+    },
+)
+_ITERATION = _Fields(
+    {
+        "iteration": _COUNT,
+        "trained": _OrNull(_text),
+        "steps_trained": _COUNT,
+        "train_steps_per_s": _OrNull(_number(0.0)),
+        "total_steps": _COUNT,
+        "estimation_steps": _COUNT,
+        "requirements": _Mapping(_PROB_OR_NULL),
+        "objective": _OrNull(_NUMBER),
+        "decomposition_proven": _boolean,
+        "planned_route": _ROUTE,
+        "subsystems": _Mapping(_Fields({**_SUBSYSTEM, "requirement": _PROB_OR_NULL})),
+        "route": _ROUTE,
+        "predicted_success": _PROB,
+        "predicted_route": _ROUTE,
+        "guaranteed_success": _PROB,
+        "empirical_success": _EMPIRICAL,
+        "exact_success": _PROB_OR_NULL,
+        "wall_time_s": _number(0.0),
+        "planned_success": _PROB,
+        "certifications": _List(_ATTEMPT),
+    },
+    {"guaranteed_route": _ROUTE},
+)
+_STATE = _Fields(
+    {
+        "iteration": _COUNT,
+        "total_steps": _COUNT,
+        "estimation_steps": _COUNT,
+        "subsystems": _Mapping(_Fields(_SUBSYSTEM)),
+        "history": _List(_ITERATION),
+        "status": _OrNull(_one_of("satisfied", "infeasible", "budget_exhausted")),
+        "reason": _OrNull(_string),
+        "elapsed_s": _number(0.0),
+        "attempts": _COUNT,
+        "alpha_spent": _UNIT,
+        "certification_steps": _COUNT,
+        "certified": _PROB,
+        "pending": _List(_text),
+        "self_check": _SELF_CHECK,
+    }
+)
+_SUMMARY = _Fields(
+    {
+        "status": _one_of("satisfied", "infeasible", "budget_exhausted"),
+        "reason": _text,
+        "seed": _COUNT,
+        "iterations": _COUNT,
+        "total_steps": _COUNT,
+        "estimation_steps": _COUNT,
+        "wall_time_s": _number(0.0),
+        "delta": _UNIT,
+        "path": _ROUTE,
+        "predicted_success": _PROB,
+        "guaranteed_success": _PROB,
+        "confidence": _OrNull(_CONFIDENCE),
+        "empirical_success": _OrNull(_EMPIRICAL),
+        "exact_success": _PROB_OR_NULL,
+        "subsystems": _Mapping(
+            _Fields(
+                {
+                    "requirement": _PROB_OR_NULL,
+                    "estimate": _UNIT,
+                    "lower_bound": _PROB,
+                    "exact": _PROB_OR_NULL,
+                    "optimal": _PROB_OR_NULL,
+                    "optimality_ratio": _OrNull(_number(0.0)),
+                    "steps": _COUNT,
+                    "capped": _boolean,
+                }
+            )
+        ),
+        "certification_steps": _COUNT,
+        "planned_success": _PROB,
+        "guarantee": _text,
+        "certification": _OrNull(
+            _Fields(
+                {"attempts": _COUNT, "alpha": _CONFIDENCE, "alpha_spent": _UNIT, "steps": _COUNT, "margin": _NUMBER}
+            )
+        ),
+        "self_check": _OrNull(_SELF_CHECK),
+    },
+    {"policy": _OrNull(_Fields({"trainer": _text, "kind": _one_of("sampling", "greedy")}))},
+)
+
+
+def _trainer_name(v: Any, where: str) -> None:
+    """ppo, optimal, or sb3:ALGORITHM (an SB3 class name)."""
+    name = v[4:] if isinstance(v, str) and v.startswith("sb3:") else None
+    if v not in ("ppo", "optimal") and not (name and name.isascii() and name.isidentifier()):
+        raise _Invalid(f'{where} must be "ppo", "optimal" or "sb3:ALGORITHM", got {_show(v)}')
+
+
+_CONFIG = _Fields(
+    {
+        "vcrl_version": _string,
+        "python": _string,
+        "versions": _Mapping(_OrNull(_string)),
+        "created": _string,
+        "preset": _OrNull(_string),
+        "layout": _Fields({"name": _string, "source": _string, "text": _text}, {"kind": _one_of("layout", "system")}),
+        "trainer": _trainer_name,
+        "env": _Fields(
+            {"observation": _one_of("index", "xyd", "pixels")},
+            {"pixels": _Fields({}, {"tile_size": _POSITIVE, "view_size": _POSITIVE, "see_through_walls": _boolean})},
+        ),
+        "ppo": _Mapping(),  # every PPOConfig field: checked where the run is rebuilt (vcrl.experiment.build)
+        "loop": _Fields(
+            {
+                "n_train": _POSITIVE,
+                "n_max": _POSITIVE,
+                "budget": _OrNull(_POSITIVE),
+                "delta": _OrNull(_UNIT),
+                "rollouts": _POSITIVE,
+                "estimate_rollouts": _POSITIVE,
+                "confidence": _CONFIDENCE,
+                "estimator": _one_of("exact", "rollouts"),
+                "capability_bounds": _boolean,
+                "solver": _one_of("exact", "scip", "gurobi"),
+                "seed": _COUNT,
+                "certify_margin": _CONFIDENCE,
+                "max_certifications": _POSITIVE,
+            }
+        ),
+    },
+    {"sb3": _Mapping()},  # an sb3:ALGORITHM trainer's hyperparameters: checked where the run is rebuilt
+)
+
+
+def _valid(shape: Check, record: Any, where: Path | str, what: str) -> None:
+    """Raise RunDirError (naming `where`) unless `record` has `shape`."""
+    try:
+        shape(record, "")
+    except _Invalid as exc:
+        raise RunDirError(f"{where} is not a valid {what}: {exc}") from None
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict:
+    out: dict = {}
+    for k, v in pairs:
+        if k in out:
+            raise ValueError(f"the key {k!r} appears twice")
+        out[k] = v
+    return out
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")  # vcrl writes non-finite numbers as null
+
+
+def _json_problem(exc: Exception) -> str:
+    if isinstance(exc, json.JSONDecodeError):
+        return f"{exc.msg} at line {exc.lineno}, column {exc.colno}"
+    return str(exc) if isinstance(exc, ValueError) else type(exc).__name__
+
+
+def _layout_names(config: dict, where: Path) -> list[str]:
+    """The subsystem names of the layout text in a (checked) config: read as YAML only, without the layout's own
+    checks (vcrl.envs, where the run is rebuilt), so that every record can be checked against them."""
+    layout = config["layout"]
+    try:
+        data = yamlio.load(layout["text"])
+    except (yaml.YAMLError, ValueError, TypeError, RecursionError):
+        data = None
+    subs = data.get("subsystems") if isinstance(data, dict) else None
+    system = layout.get("kind") == "system"  # unnamed subsystems of a system file are c0, c1, ...
+    if not isinstance(subs, list) or not subs or not all(isinstance(s, dict) and (system or "name" in s) for s in subs):
+        raise RunDirError(f"{where} is not a valid run configuration: layout.text is not a layout with subsystems")
+    names = [str(s.get("name", f"c{k}")) for k, s in enumerate(subs)]
+    if len(set(names)) != len(names):
+        raise RunDirError(f"{where} is not a valid run configuration: the layout names a subsystem twice")
+    if data.get("name") and str(data["name"]) != layout["name"]:
+        raise RunDirError(f"{where} is not a valid run configuration: layout.name is not the layout text's name")
+    return names
+
+
+def _check_names(what: str, found: Collection[str], names: Collection[str], exact: bool = True) -> None:
+    if (set(found) != set(names)) if exact else not set(found) <= set(names):
+        raise _Invalid(f"{what} ({', '.join(found) or 'none'}) are not the layout's subsystems ({', '.join(names)})")
+
+
+def _check_history(records: list[dict], names: list[str]) -> None:
+    """Iteration records as the loop writes them: numbered 1, 2, ... (or one plan-only record 0), each with every
+    subsystem of the layout, steps that add up, and certification attempts numbered in order."""
+    numbers = [r["iteration"] for r in records]
+    if numbers != list(range(1, len(records) + 1)) and numbers != [0]:
+        raise _Invalid(f"the iterations are numbered {numbers[:12]}, not 1, 2, ...")
+    total, steps = 0, dict.fromkeys(names, 0)
+    attempts = 0
+    for r in records:
+        at = f"iteration {r['iteration']}"
+        _check_names(f"{at}: the subsystems", list(r["subsystems"]), names)
+        _check_names(f"{at}: the requirements", list(r["requirements"]), names)
+        routes = [r["planned_route"], r["route"], r["predicted_route"], r.get("guaranteed_route", [])]
+        routes += [a["route"] for a in r["certifications"]] + [list(a["subsystems"]) for a in r["certifications"]]
+        routes += [a["end_to_end"]["route"] for a in r["certifications"] if "end_to_end" in a]
+        _check_names(f"{at}: the routes' subsystems", {n for route in routes for n in route}, names, exact=False)
+        trained = r["trained"]
+        if (trained is None) != (r["iteration"] == 0) or (trained is None and r["steps_trained"]):
+            raise _Invalid(f"{at}: 'trained' is {trained!r}, with {r['steps_trained']} steps")
+        if trained is not None and trained not in names:
+            raise _Invalid(f"{at} trained {trained!r}, which is not a subsystem of the layout")
+        total += r["steps_trained"]
+        if r["total_steps"] != total:
+            raise _Invalid(f"{at}: total_steps {r['total_steps']} is not the sum of steps_trained ({total})")
+        if trained is not None:
+            steps[trained] += r["steps_trained"]
+        for n in names:
+            if r["subsystems"][n]["steps"] != steps[n]:
+                raise _Invalid(
+                    f"{at}: {n} has {r['subsystems'][n]['steps']} steps, the iterations trained it {steps[n]}"
+                )
+        for a in r["certifications"]:
+            attempts += 1
+            if a["attempt"] != attempts:
+                raise _Invalid(f"{at}: certification attempt {a['attempt']} should be attempt {attempts}")
+
+
+def _check_state(state: dict, names: list[str]) -> None:
+    """A checkpoint as the loop writes it: its history (`_check_history`), and its totals agree with it."""
+    history = state["history"]
+    _check_names("its subsystems", list(state["subsystems"]), names)
+    _check_history(history, names)
+    trained = [r for r in history if r["iteration"] > 0]
+    if state["iteration"] != len(trained):
+        raise _Invalid(f"iteration is {state['iteration']}, the history holds {len(trained)} iterations")
+    if history and not trained and state["status"] is None:
+        raise _Invalid("a plan-only history (iteration 0) belongs to a finished run, but status is null")
+    last = history[-1] if history else None
+    if state["total_steps"] != (last["total_steps"] if last else 0):
+        raise _Invalid(f"total_steps {state['total_steps']} is not the history's")
+    for n, rec in state["subsystems"].items():
+        steps = last["subsystems"][n]["steps"] if last else 0
+        if rec["steps"] != steps or (last is not None and rec["capped"] != last["subsystems"][n]["capped"]):
+            raise _Invalid(f"subsystems.{n} does not agree with the last iteration of the history")
+        if (rec["policy_file"] is None) != (rec["policy_sha256"] is None):
+            raise _Invalid(f"subsystems.{n} has a policy file without a checksum, or a checksum without a file")
+        names_ok = {policy_file_name(n, rec["steps"], suffix) for suffix in POLICY_SUFFIXES}
+        if rec["policy_file"] is not None and rec["policy_file"] not in names_ok:
+            raise _Invalid(
+                f"subsystems.{n}.policy_file is {rec['policy_file']!r}, not {policy_file_name(n, rec['steps'])!r}"
+            )
+    attempts = [a for r in history for a in r["certifications"]]
+    if state["attempts"] != len(attempts) or state["certification_steps"] != sum(a["steps"] for a in attempts):
+        raise _Invalid("attempts and certification_steps do not agree with the history's certification attempts")
+    if state["alpha_spent"] != (attempts[-1]["alpha_spent"] if attempts else 0.0):
+        raise _Invalid("alpha_spent is not that of the last certification attempt")
+    _check_names("pending", state["pending"], names, exact=False)
+
+
+#: Policy file suffixes: vcrl's .npz, and .json for SB3 (the sidecar of NAME.zip, whose checksum it holds).
+POLICY_SUFFIXES = (".npz", ".json")
+
+
+def policy_file_name(subsystem: str, steps: int, suffix: str = ".npz") -> str:
+    """The file under policies/ that holds `subsystem`'s policy after `steps` training steps."""
+    return f"{subsystem}-{steps:010d}{suffix}"
+
+
+TRAIN_COLUMNS = ("iteration", "subsystem", "update")
+
+
+def _train_rows(
+    text: str, where: Path, names: Collection[str] | None = None, committed: int | None = None
+) -> tuple[list[str], list[dict]]:
+    """train.csv's columns and rows, checked to be what the run wrote: a header starting iteration, subsystem,
+    update; every row complete, its iteration and update counting up (1, 2, ... within an iteration), one subsystem
+    per iteration; and no row past the iteration after `committed` (rows of one uncommitted iteration can be
+    there after a crash).  Anything else raises RunDirError: a corrupted train.csv is refused, never trimmed."""
+
+    def bad(problem: str) -> RunDirError:
+        return RunDirError(f"{where} is not a valid training log: {problem}")
+
+    if not text.endswith("\n"):
+        raise bad("it is empty" if not text else "it ends in the middle of a row")
+    try:
+        table = list(csv.reader(io.StringIO(text, newline="")))
+    except csv.Error as exc:
+        raise bad(str(exc)) from None
+    columns, body = table[0], table[1:]
+    if tuple(columns[:3]) != TRAIN_COLUMNS or len(set(columns)) != len(columns) or not all(columns):
+        raise bad(f"its header is not {','.join(TRAIN_COLUMNS)},... with distinct column names")
+    rows: list[dict] = []
+    last: tuple[int, str, int] | None = None
+    for k, row in enumerate(body, 2):
+        if len(row) != len(columns):
+            raise bad(f"row {k} has {len(row)} fields, the header {len(columns)}")
+        rec = dict(zip(columns, row))
+        it, sub, up = rec["iteration"], rec["subsystem"], rec["update"]
+        if not (it.isdecimal() and up.isdecimal() and it.isascii() and up.isascii()) or int(it) < 1 or int(up) < 1:
+            raise bad(f"row {k}: iteration and update must be positive integers, got {it!r} and {up!r}")
+        if names is not None and sub not in names:
+            raise bad(f"row {k}: {sub!r} is not a subsystem of the run")
+        for c in columns[3:]:
+            try:
+                float(rec[c] or 0)
+            except ValueError:
+                raise bad(f"row {k}: {c} is {rec[c]!r}, not a number") from None
+        here = (int(it), sub, int(up))
+        if last is not None and here[0] == last[0]:
+            ok = here[1] == last[1] and here[2] == last[2] + 1
+        else:
+            ok = here[2] == 1 and (last is None or here[0] > last[0])
+        if not ok:
+            raise bad(f"row {k} (iteration {it}, {sub}, update {up}) does not follow the row before it")
+        if committed is not None and here[0] > committed + 1:
+            raise bad(f"row {k} belongs to iteration {it}, but the checkpoint is at iteration {committed}")
+        last = here
+        rows.append(rec)
+    return columns, rows
 
 
 class RunDir:
@@ -104,61 +643,121 @@ class RunDir:
         return run
 
     # -- reading ---------------------------------------------------------------------------
+    #
+    # Every reader checks its record's shape (above) and its agreement with the records it depends on, and turns
+    # whatever does not fit into one RunDirError naming the file: a truncated or corrupted record is refused, never
+    # misread, and never changes anything on disk.
 
     def _text(self, name: str) -> str:
         p = self.path / name
         try:
-            return p.read_text()
+            return p.read_bytes().decode("utf-8")  # no newline translation: what was written, byte for byte
         except (OSError, UnicodeDecodeError) as exc:
-            raise RunDirError(f"cannot read {p}: {type(exc).__name__}") from None
+            reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else type(exc).__name__
+            raise RunDirError(f"cannot read {p}: {reason}") from None
 
     def config(self) -> dict:
+        """config.yaml, checked: its fields, and its layout text down to the subsystems' names."""
         p = self.path / "config.yaml"
         try:
             data = yamlio.load(self._text("config.yaml"))
         except yaml.YAMLError as exc:
             raise RunDirError(f"cannot read {p}: not valid YAML at {yamlio.describe(exc)}") from None
+        except (ValueError, TypeError, RecursionError) as exc:  # e.g. a timestamp with month 13
+            raise RunDirError(f"cannot read {p}: not valid YAML ({type(exc).__name__})") from None
         if not isinstance(data, dict):
             raise RunDirError(f"{p} is not a run configuration")
-        return check_version(data, p)
+        config = check_version(data, p)
+        _valid(_CONFIG, config, p, "run configuration")
+        _layout_names(config, p)
+        return config
+
+    def subsystem_names(self) -> list[str]:
+        """The subsystems of the run's layout, in order (from config.yaml)."""
+        return _layout_names(self.config(), self.path / "config.yaml")
 
     def _json(self, name: str) -> Any:
         try:
-            return json.loads(self._text(name))
-        except json.JSONDecodeError as exc:
-            raise RunDirError(f"cannot read {self.path / name}: {type(exc).__name__}") from None
+            return json.loads(self._text(name), object_pairs_hook=_no_duplicates, parse_constant=_no_constant)
+        except (ValueError, RecursionError) as exc:  # json.JSONDecodeError is a ValueError
+            raise RunDirError(f"cannot read {self.path / name}: not valid JSON ({_json_problem(exc)})") from None
 
     def state(self) -> dict | None:
         """The last checkpoint, or None if the run never finished an iteration."""
-        if not (self.path / "state.json").exists():
+        p = self.path / "state.json"
+        if not p.exists():
             return None
-        return check_version(self._json("state.json"), self.path / "state.json")
+        state = check_version(self._json("state.json"), p)
+        _valid(_STATE, state, p, "checkpoint")
+        names = self.subsystem_names()
+        try:
+            _check_state(state, names)
+        except _Invalid as exc:
+            raise RunDirError(f"{p} is not a valid checkpoint: {exc}") from None
+        return state
 
     def summary(self) -> dict | None:
-        """summary.json, or None if the run has not written one."""
-        if not (self.path / "summary.json").exists():
+        """summary.json, or None if the run has not written one; checked against config.yaml and iterations.jsonl."""
+        p = self.path / "summary.json"
+        if not p.exists():
             return None
-        return check_version(self._json("summary.json"), self.path / "summary.json")
+        summary = check_version(self._json("summary.json"), p)
+        _valid(_SUMMARY, summary, p, "run summary")
+        config = self.config()
+        names = _layout_names(config, self.path / "config.yaml")
+        records = [r for r in self.iterations() if r["iteration"] > 0]
+        loop = config["loop"]
+        problems = [
+            set(summary["subsystems"]) != set(names)
+            and f"its subsystems {', '.join(summary['subsystems'])} are not the layout's {', '.join(names)} "
+            "(config.yaml)",
+            not set(summary["path"]) <= set(names) and f"its path {summary['path']} leaves the layout (config.yaml)",
+            summary["seed"] != loop["seed"] and f"its seed {summary['seed']} is not config.yaml's {loop['seed']}",
+            loop["delta"] is not None
+            and summary["delta"] != loop["delta"]
+            and f"its delta {summary['delta']} is not config.yaml's {loop['delta']}",
+            summary["iterations"] != len(records)
+            and f"it counts {summary['iterations']} iterations, iterations.jsonl holds {len(records)}",
+            bool(records)
+            and summary["total_steps"] != records[-1]["total_steps"]
+            and f"its total_steps {summary['total_steps']} are not those of the last line of iterations.jsonl",
+        ]
+        problem = next((x for x in problems if x), None)
+        if problem:
+            raise RunDirError(f"{p} does not fit the run: {problem}")
+        return summary
 
     def iterations(self) -> list[dict]:
         """The records of iterations.jsonl, in order (empty before the first iteration)."""
         p = self.path / "iterations.jsonl"
         if not p.exists():
             return []
+        text = self._text("iterations.jsonl")
+        names = self.subsystem_names()
         out = []
-        for i, line in enumerate(self._text("iterations.jsonl").splitlines(), 1):
+        for i, line in enumerate(text.split("\n"), 1):
             if not line.strip():
                 continue
+            where = f"{p}, line {i}"
             try:
-                out.append(check_version(json.loads(line), f"{p}:{i}"))
-            except json.JSONDecodeError as exc:
-                raise RunDirError(f"cannot read {p}, line {i}: {type(exc).__name__}") from None
+                record = json.loads(line, object_pairs_hook=_no_duplicates, parse_constant=_no_constant)
+            except (ValueError, RecursionError) as exc:
+                raise RunDirError(f"cannot read {where}: not valid JSON ({_json_problem(exc)})") from None
+            record = check_version(record, where)
+            _valid(_ITERATION, record, where, "iteration record")
+            out.append(record)
+        try:
+            _check_history(out, names)
+        except _Invalid as exc:
+            raise RunDirError(f"{p} is not a valid iteration log: {exc}") from None
         return out
 
-    def train_log(self) -> list[dict]:
-        """train.csv as rows of strings (empty when the learner logs nothing)."""
+    def train_log(self, names: Collection[str] | None = None) -> list[dict]:
+        """train.csv as rows of strings (empty when the learner logs nothing), checked (see `_train_rows`)."""
         p = self.path / "train.csv"
-        return list(csv.DictReader(io.StringIO(self._text("train.csv")))) if p.exists() else []
+        if not p.exists():
+            return []
+        return _train_rows(self._text("train.csv"), p, names)[1]
 
     # -- writing ---------------------------------------------------------------------------
 
@@ -166,7 +765,7 @@ class RunDir:
         """Save changed policies and diagnostics, then the loop state (the commit point), then the derived files."""
         for name, policy in policies.items():
             rec = state.subsystems[name]
-            fname = f"{name}-{rec.steps:010d}.npz"
+            fname = policy_file_name(name, rec.steps, backend.policy_suffix)
             backend.save(name, policy, self.policy_dir / fname, {"iteration": state.iteration})
             rec.policy_file = fname
             rec.policy_sha256 = hashlib.sha256((self.policy_dir / fname).read_bytes()).hexdigest()
@@ -174,9 +773,9 @@ class RunDir:
             self._append_train_rows(train_rows)
         write_atomic(self.path / "state.json", jsonio.dumps(stamp(state.to_dict())))
         write_atomic(self.path / "iterations.jsonl", "".join(jsonio.dumps(stamp(r)) + "\n" for r in state.history))
-        keep = {r.policy_file for r in state.subsystems.values()}
-        for f in self.policy_dir.glob("*.npz"):
-            if f.name not in keep:
+        keep = {Path(r.policy_file).stem for r in state.subsystems.values() if r.policy_file}
+        for f in self.policy_dir.glob("*"):  # older policy files (and the .zip models of SB3 sidecars)
+            if f.suffix in (*POLICY_SUFFIXES, ".zip") and f.stem not in keep:
                 f.unlink(missing_ok=True)
 
     def _append_train_rows(self, rows: list[dict]) -> None:
@@ -191,17 +790,18 @@ class RunDir:
         writer.writerows(rows)
         write_atomic(p, old + buf.getvalue())
 
-    def trim_train_log(self, iteration: int) -> None:
-        """Drop train.csv rows of iterations after `iteration` (written before a crash, never committed)."""
+    def trim_train_log(self, iteration: int, names: Collection[str] | None = None) -> None:
+        """Drop train.csv rows of the iteration after `iteration` (written before a crash, never committed).
+
+        A train.csv that is not what the run wrote (`_train_rows`; `names`: the run's subsystems) is refused
+        with RunDirError, not trimmed: only rows of an uncommitted iteration are ever dropped."""
         p = self.path / "train.csv"
         if not p.exists():
             return
-        text = self._text("train.csv")
-        rows = list(csv.DictReader(io.StringIO(text)))
-        keep = [r for r in rows if r.get("iteration", "").isdigit() and int(r["iteration"]) <= iteration]
+        columns, rows = _train_rows(self._text("train.csv"), p, names, committed=iteration)
+        keep = [r for r in rows if int(r["iteration"]) <= iteration]
         if len(keep) == len(rows):
             return
-        columns = next(csv.reader(io.StringIO(text)))
         buf = io.StringIO()
         writer = csv.DictWriter(buf, columns, lineterminator="\n")
         writer.writeheader()
@@ -209,7 +809,8 @@ class RunDir:
         write_atomic(p, buf.getvalue())
 
     def load_policies(self, state, backend) -> dict:
-        """Every checkpointed policy, each checked against its checksum in state.json before it is loaded."""
+        """Every checkpointed policy, each checked against its checksum in state.json before it is loaded, and
+        against the run (its steps) after; any mismatch raises RunDirError naming the files."""
         out = {}
         for name, rec in state.subsystems.items():
             if rec.policy_file is None:
@@ -218,10 +819,26 @@ class RunDir:
             try:
                 digest = hashlib.sha256(path.read_bytes()).hexdigest()
             except OSError as exc:
-                raise RunDirError(f"cannot read {path}: {exc.strerror or type(exc).__name__}") from None
+                reason = exc.strerror or type(exc).__name__
+                raise RunDirError(f"cannot read {path}, {name}'s policy in state.json: {reason}") from None
             if rec.policy_sha256 is not None and digest != rec.policy_sha256:
                 raise RunDirError(f"{path} does not match its checksum in state.json: the file is corrupt")
-            out[name] = backend.load(name, path)
+            try:
+                policy = backend.load(name, path)
+            except ValueError as exc:  # PolicyFileError
+                if rec.policy_sha256 is None or not getattr(exc, "misfit", False):
+                    raise
+                # the file is the one the run wrote (its checksum matches): a change is more likely in config.yaml
+                raise RunDirError(
+                    f"{exc}; the file matches its checksum in state.json, so {self.path / 'config.yaml'} may have "
+                    "changed since the run wrote it"
+                ) from None
+            if backend.steps(policy) != rec.steps:
+                raise RunDirError(
+                    f"{path} holds a policy of {backend.steps(policy)} steps, {self.path / 'state.json'} "
+                    f"records {rec.steps} for {name}"
+                )
+            out[name] = policy
         return out
 
     def write_json(self, name: str, obj) -> Path:

@@ -1,38 +1,38 @@
 """The labyrinth as an ICRL backend: any layout file, a trainer, and exact verification on its tabular model.
 
 This is the shell that wires a layout to the loop (`vcrl.icrl.backend`): it
-owns the tabular model, the trainer (`vcrl.backends.trainers`) and the
-rollouts, and declares `Capability.EXACT` and `Capability.CAPABILITY_BOUNDS`
-since the layout's model is known exactly.
+builds the layout's tabular model and its trainer (`vcrl.backends.trainers`:
+`ppo`, `optimal`, or `sb3:ALGORITHM` for any Stable-Baselines3 algorithm with
+a discrete-action policy); everything else, exact verification included, is
+`vcrl.backends.tabular.TabularBackend`'s, since the layout's model is known
+exactly.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
-import numpy as np
-
-from vcrl.backends.trainers import OBSERVATIONS, OracleTrainer, PPOTrainer, uniform_table
+from vcrl.backends.tabular import TabularBackend
+from vcrl.backends.trainers import (
+    OBSERVATIONS,
+    SB3_PREFIX,
+    OracleTrainer,
+    PPOTrainer,
+    SB3LabyrinthTrainer,
+    sb3_algorithm,
+)
 from vcrl.envs.layout import Layout, load_layout
 from vcrl.envs.tabular import tabular_model
-from vcrl.hlm.model import HLM
-from vcrl.hlm.planning import MetaPolicy
-from vcrl.icrl.backend import Capability, CompositeRollouts
-from vcrl.learn import OnUpdate, TabularTrainer
-from vcrl.spec import Spec
-from vcrl.verify import optimal_subsystem_success
-from vcrl.verify.estimate import Estimate, estimate_from_counts, split_rollouts
-from vcrl.verify.montecarlo import simulate_composite, simulate_subtask
+from vcrl.learn import TabularTrainer
 
-TRAINERS = ("ppo", "optimal")
+TRAINERS = ("ppo", "optimal")  # and sb3:ALGORITHM (SB3_PREFIX)
 
 
-class LabyrinthBackend:
-    """ICRL's view of a layout: trainer `ppo` (JAX PPO, default) or `optimal` (value iteration oracle)."""
+class LabyrinthBackend(TabularBackend):
+    """ICRL's view of a layout: trainer `ppo` (JAX PPO, default), `optimal` (value iteration oracle) or
+    `sb3:ALGORITHM` (Stable-Baselines3 on the MiniGrid env, hyperparameters `sb3` in RL Zoo's style).
 
-    capabilities = frozenset({Capability.EXACT, Capability.CAPABILITY_BOUNDS, Capability.FINITE_ENTRY})
+    Verification, sigma* bounds, rollouts and persistence are `TabularBackend`'s, on the layout's model."""
 
     def __init__(
         self,
@@ -41,10 +41,16 @@ class LabyrinthBackend:
         ppo: dict | None = None,
         observation: str = "index",
         pixels: dict | None = None,
+        sb3: dict | None = None,
     ):
         self.layout = load_layout(layout)
-        if trainer not in TRAINERS:
-            raise ValueError(f"unknown trainer '{trainer}': choose one of {', '.join(TRAINERS)}")
+        algorithm = sb3_algorithm(trainer)
+        if trainer not in TRAINERS and algorithm is None:
+            raise ValueError(
+                f"unknown trainer '{trainer}': choose one of {', '.join(TRAINERS)} or {SB3_PREFIX}ALGORITHM"
+            )
+        if sb3 is not None and algorithm is None:
+            raise ValueError(f"sb3 settings need an {SB3_PREFIX}ALGORITHM trainer, not {trainer!r}")
         if observation not in OBSERVATIONS:
             raise ValueError(f"unknown observation '{observation}': choose one of {', '.join(OBSERVATIONS)}")
         ppo = dict(ppo or {})
@@ -61,81 +67,23 @@ class LabyrinthBackend:
         elif pixels is not None:
             raise ValueError("pixels settings need observation 'pixels'")
         self.observation, self.pixels = observation, pixels
-        self.mdp = tabular_model(self.layout)
-        self.spec: Spec = self.layout.spec()
+        mdp, spec = tabular_model(self.layout), self.layout.spec()
         self.ppo = ppo
-        self.trainer: TabularTrainer = (
-            OracleTrainer(self.mdp, self.spec)
-            if trainer == "optimal"
-            else PPOTrainer(self.layout, self.mdp, ppo, observation, pixel_config)
-        )
-        self._tables: dict[str, tuple[Any, np.ndarray]] = {}  # the last table per subsystem, by policy state
-
-    # -- training ---------------------------------------------------------------------
-
-    def train(self, name: str, state, n_steps: int, seed: int, on_update: OnUpdate | None = None):
-        return self.trainer.train(name, state, n_steps, seed, on_update)
-
-    def steps(self, state) -> int:
-        return 0 if state is None else self.trainer.steps(state)
-
-    def table(self, name: str, state) -> np.ndarray:
-        """The policy as an (S, A) table over the tabular states (uniform when untrained)."""
-        if state is None:
-            return uniform_table(self.mdp)
-        cached = self._tables.get(name)
-        if cached is not None and cached[0] is state:
-            return cached[1]
-        table = self.trainer.table(name, state)
-        self._tables[name] = (state, table)
-        return table
-
-    # -- verification -----------------------------------------------------------------
-
-    def capability_bounds(self) -> dict[str, float]:
-        """inf_s sigma*_c(s) per subsystem: no policy can exceed it (a sound hard upper bound on p_c)."""
-        return {c.name: optimal_subsystem_success(self.mdp, c).infimum for c in self.spec.subsystems}
-
-    def estimate(self, name: str, state, n_rollouts: int, confidence: float, seed: int) -> Estimate:
-        """Rollouts from each entry state, with a Clopper-Pearson lower bound on the worst one."""
-        c = self.spec.subsystem(name)
-        starts = np.array(sorted(c.entry), dtype=np.int32)
-        per = split_rollouts(n_rollouts, len(starts))
-        if state is None:
-            succ, steps = simulate_subtask(
-                self.mdp, uniform_table(self.mdp), starts, c.exit, c.horizon, per, np.random.default_rng(seed)
-            )
+        chosen: TabularTrainer
+        if algorithm is not None:
+            chosen = SB3LabyrinthTrainer(self.layout, mdp, spec, algorithm, sb3, observation)
+        elif trainer == "optimal":
+            chosen = OracleTrainer(mdp, spec)
         else:
-            succ, steps = self.trainer.rollouts(name, state, starts, per, c.horizon, seed)
-        return estimate_from_counts(succ, np.full(len(starts), per), confidence, steps)
-
-    def composite_rollouts(
-        self, hlm: HLM, meta_policy: MetaPolicy, states: Mapping[str, Any], n_rollouts: int, seed: int
-    ) -> CompositeRollouts:
-        """Monte Carlo episodes of the composition in the tabular model (the executed policy tables)."""
-        tables = {n: self.table(n, states.get(n)) for n in hlm.names}
-        succ, steps = simulate_composite(self.mdp, hlm, meta_policy, tables, n_rollouts, np.random.default_rng(seed))
-        return CompositeRollouts(int(succ), int(n_rollouts), int(steps))
-
-    # -- persistence and records -------------------------------------------------------
-
-    def save(self, name: str, state, path: Path, extra: dict) -> None:
-        c = self.spec.subsystem(name)
-        header = {
-            "name": c.name,
-            "entry": sorted(map(list, c.entry)),
-            "exit": sorted(map(list, c.exit)),
-            "horizon": c.horizon,
-        }
-        self.trainer.save(name, state, path, header, extra)
-
-    def load(self, name: str, path: Path):
-        return self.trainer.load(name, path)
+            chosen = PPOTrainer(self.layout, mdp, ppo, observation, pixel_config)
+        super().__init__(mdp, spec, chosen)
 
     def config(self) -> dict:
+        section = "sb3" if isinstance(self.trainer, SB3LabyrinthTrainer) else "ppo"
         return {
             "trainer": self.trainer.name,
             "observation": self.observation,
             "pixels": self.pixels,
-            "ppo": self.trainer.config(),
+            section: self.trainer.config(),
+            "policy": self.policy,
         }

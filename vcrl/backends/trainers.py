@@ -1,4 +1,5 @@
-"""The labyrinth's trainers (`vcrl.learn.TabularTrainer`): JAX PPO on the layout's JAX env, and an oracle.
+"""The labyrinth's trainers (`vcrl.learn.TabularTrainer`): JAX PPO on the layout's JAX env, any
+Stable-Baselines3 algorithm on the real MiniGrid env, and an oracle.
 
 `PPOTrainer` trains one PPO policy per subsystem on the functional JAX
 environment of the layout (`vcrl.envs.jax_env`), with the network input
@@ -9,14 +10,22 @@ CDF, so it differs from the verified table by float32 rounding (of the order
 of 1e-6 in total variation per step; README, "What exact covers").  `OracleTrainer` (`--trainer optimal`) charges the
 steps it is asked for and returns a deterministic policy greedy in the
 finite-horizon value iteration of the tabular model (`vcrl.verify`).
+`SB3LabyrinthTrainer` (`--trainer sb3:PPO`, `sb3:A2C`, `sb3:DQN`, ...) trains
+with `vcrl.learn.sb3` on `vcrl.envs.minigrid_env.LabyrinthEnv`.
+
+Every trainer names the policy it certifies (`kind`, as `vcrl.runs.POLICY_KINDS`):
+"sampling" (the table is the distribution actions are drawn from) or
+"greedy" (one-hot rows), and the suffix of its policy files (`policy_suffix`).
 """
 
 from __future__ import annotations
 
+import functools
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from functools import cached_property, lru_cache
 from pathlib import Path
@@ -65,6 +74,8 @@ class OracleTrainer:
     """
 
     name = "optimal"
+    kind = "greedy"
+    policy_suffix = ".npz"
 
     def __init__(self, mdp: TabularMDP, spec: Spec):
         self.mdp, self.spec = mdp, spec
@@ -113,10 +124,66 @@ class OracleTrainer:
 # -- PPO on the JAX environment --------------------------------------------------------------------
 
 
-class PPOTrainer:
-    """vcrl's JAX PPO (`vcrl.learn.ppo`) on the layout's JAX environment, one policy per subsystem."""
+class JaxPPOTrainer:
+    """vcrl's JAX PPO (`vcrl.learn.ppo`) on a functional JAX environment, one policy per subsystem.
+
+    Subclasses give the algorithm (`algo`: the `PPO` of their `FunctionalEnv`), each subsystem's
+    environment arrays (`env_params`), the policy table and rollouts; training, step counts, the
+    configuration and policy files are the same for all."""
 
     name = "ppo"
+    kind = "sampling"
+    policy_suffix = ".npz"
+    ppo: dict
+    algo: Any  # the PPO of the subclass's FunctionalEnv
+
+    @property
+    def env_params(self) -> dict[str, Any]:
+        """Subsystem -> that subsystem's environment arrays (the subclass's)."""
+        raise NotImplementedError
+
+    def config(self) -> dict:
+        from vcrl.learn.ppo import PPOConfig
+
+        return asdict(PPOConfig(**self.ppo))
+
+    def train(self, subsystem: str, state, n_steps: int, seed: int, on_update: OnUpdate | None = None):
+        import jax
+
+        params = self.env_params[subsystem]
+        if state is None:
+            state = self.algo.init(params, seed)
+        updates: list = []
+        state = self.algo.train(state, params, n_steps, lambda i, n, st, metrics: updates.append(metrics))
+        # JAX dispatches asynchronously: wait, so that the loop's train time (steps/s) is the real one;
+        # the diagnostics are fetched once, after the last update, so the updates still pipeline
+        state = jax.block_until_ready(state)
+        if on_update is not None:
+            for metrics in jax.device_get(updates):
+                on_update({k: float(v) for k, v in metrics.items()})
+        return state
+
+    def steps(self, state) -> int:
+        return int(state.steps)
+
+    def save(self, subsystem: str, state, path: Path, header: dict, extra: dict) -> None:
+        save_policy(
+            path,
+            state,
+            subsystem=header,
+            steps=int(state.steps),
+            algorithm=self.name,
+            config=self.config(),
+            extra=extra,
+        )
+
+    def load(self, subsystem: str, path: Path):
+        state, _ = load_policy(path, self.algo.init(self.env_params[subsystem], 0))
+        return state
+
+
+class PPOTrainer(JaxPPOTrainer):
+    """vcrl's JAX PPO on the layout's JAX environment (`vcrl.envs.jax_env`), with the network input `observation`."""
 
     def __init__(
         self, layout: Layout, mdp: TabularMDP, ppo: dict, observation: str = "index", pixel_config: Any = None
@@ -173,30 +240,6 @@ class PPOTrainer:
         p = next(iter(self.env_params.values()))
         return je.onehot(je.EnvState(*(jnp.asarray(st[:, i]) for i in range(3)), jnp.zeros(len(st), jnp.int32)), p)
 
-    def config(self) -> dict:
-        from vcrl.learn.ppo import PPOConfig
-
-        return asdict(PPOConfig(**self.ppo))
-
-    def train(self, subsystem: str, state, n_steps: int, seed: int, on_update: OnUpdate | None = None):
-        import jax
-
-        params = self.env_params[subsystem]
-        if state is None:
-            state = self.algo.init(params, seed)
-        updates: list = []
-        state = self.algo.train(state, params, n_steps, lambda i, n, st, metrics: updates.append(metrics))
-        # JAX dispatches asynchronously: wait, so that the loop's train time (steps/s) is the real one;
-        # the diagnostics are fetched once, after the last update, so the updates still pipeline
-        state = jax.block_until_ready(state)
-        if on_update is not None:
-            for metrics in jax.device_get(updates):
-                on_update({k: float(v) for k, v in metrics.items()})
-        return state
-
-    def steps(self, state) -> int:
-        return int(state.steps)
-
     def table(self, subsystem: str, state) -> np.ndarray:
         if self.observation == "pixels":  # the CNN on every state's image, in fixed-size batches
             return batched_action_probs(self.algo, state.params, self.features)
@@ -209,20 +252,148 @@ class PPOTrainer:
 
         return rollout_counts(self.algo, state.params, self.env_params[subsystem], starts, n_per_start, horizon, seed)
 
+
+# -- any Stable-Baselines3 algorithm on the MiniGrid env -------------------------------------------
+
+SB3_PREFIX = "sb3:"
+#: vcrl's network inputs as LabyrinthEnv observations: the state index (a Discrete observation, which
+#: SB3 one-hot encodes for an MLP, as vcrl's PPO does) or one-hot x, y and d concatenated.  Measured with
+#: SB3's PPO on the two-room layout: "index" reached 0.996 exact success in 8k steps, "xyd" 0.935.
+SB3_OBSERVATIONS = {"index": "index", "xyd": "onehot"}
+
+
+def sb3_algorithm(trainer: str) -> str | None:
+    """The algorithm named by an `sb3:NAME` trainer (None for any other trainer name)."""
+    if isinstance(trainer, str) and trainer.startswith(SB3_PREFIX) and trainer[len(SB3_PREFIX) :]:
+        return trainer[len(SB3_PREFIX) :]
+    return None
+
+
+def _minigrid_env(layout: Layout, observation: str, subsystem: str):
+    from vcrl.envs.minigrid_env import LabyrinthEnv
+
+    return LabyrinthEnv(layout, subsystem, observation=observation)
+
+
+class SB3LabyrinthTrainer:
+    """A Stable-Baselines3 algorithm with a discrete-action policy (`sb3:PPO`, `sb3:A2C`, `sb3:DQN`, ...).
+
+    Trains with `vcrl.learn.sb3.SB3Trainer` on the real MiniGrid environment of
+    each subsystem (`LabyrinthEnv(layout, subsystem, observation)`), with the
+    RL Zoo-style `settings` of the config's `sb3` section.
+
+    The policy that is certified is the policy that runs.  `table` applies
+    SB3's policy to every tabular state's observation: for actor-critic
+    algorithms (PPO, A2C) the *sampling* distribution (float32 probabilities,
+    renormalised in float64; SB3's `predict(deterministic=False)` draws from
+    it), for value methods (DQN) the *greedy* one-hot argmax-Q policy, SB3's
+    `predict(deterministic=True)`; DQN's `predict` during training is
+    epsilon-greedy, and that exploring policy is not the one certified.
+    `rollouts` executes the same table in the tabular model (as
+    `OracleTrainer` does), so what is verified exactly, estimated from
+    rollouts and returned by `vcrl.load_run` is one policy.
+
+    Policy files are the adapter's `NAME.zip` (SB3's format) and `NAME.json`
+    sidecar.  `policy_suffix` is ".json": a run directory names the sidecar
+    and records its checksum, and the sidecar holds the zip's, which loading
+    checks; so state.json's checksum covers the model and its metadata.  A policy
+    loaded on `--resume` continues from its parameters, optimiser and step
+    count, but with fresh episodes and random streams (`vcrl.learn.sb3`), so
+    a resumed run that trains such a policy again differs from one never
+    interrupted.
+    """
+
+    policy_suffix = ".json"
+
+    def __init__(
+        self,
+        layout: Layout,
+        mdp: TabularMDP,
+        spec: Spec,
+        algorithm: str,
+        settings: Mapping | None = None,
+        observation: str = "index",
+    ):
+        from vcrl.learn.sb3 import SB3Trainer, resolve_settings
+
+        if observation not in SB3_OBSERVATIONS:
+            raise ValueError(
+                f"the sb3 trainers take env observation {' or '.join(SB3_OBSERVATIONS)}, not {observation!r}"
+            )
+        self.layout, self.mdp, self.spec, self.observation = layout, mdp, spec, observation
+        try:
+            self.settings = resolve_settings(algorithm, settings)
+        except ImportError as exc:  # without the vcrl[sb3] extra: one line wherever the trainer is built
+            raise ValueError(str(exc)) from None
+        make_env = functools.partial(_minigrid_env, layout, SB3_OBSERVATIONS[observation])
+        self.adapter = SB3Trainer.from_settings(make_env, algorithm, self.settings)
+        self.name = SB3_PREFIX + self.adapter.algorithm_name
+        self.kind = self.adapter.kind
+
+    def check(self) -> None:
+        """Build the algorithm once on the first subsystem and take its policy table on a few states
+        (ValueError, one line, if SB3 refuses the action space or the settings, or the policy has no table)."""
+        try:
+            self.adapter.check(self.spec.subsystems[0].name, self.features[:4])
+        except ValueError as exc:
+            hint = (
+                "; the labyrinth's actions are Discrete(3): use an algorithm with a discrete-action policy "
+                "(e.g. sb3:PPO, sb3:A2C, sb3:DQN)"
+                if "action space" in str(exc)
+                else ""
+            )
+            raise ValueError(f"trainer {self.name}: {exc}{hint}") from None
+
+    @cached_property
+    def features(self) -> np.ndarray:
+        """The environment's observation of every tabular state, in the model's order."""
+        env = _minigrid_env(self.layout, SB3_OBSERVATIONS[self.observation], self.spec.subsystems[0].name)
+        out = []
+        for s in self.mdp.states:
+            env.set_state(s)
+            out.append(env.gen_obs())
+        return np.asarray(out)
+
+    def config(self) -> dict:
+        return dict(self.settings)
+
+    def train(self, subsystem: str, state, n_steps: int, seed: int, on_update: OnUpdate | None = None):
+        return self.adapter.train(subsystem, state, n_steps, seed, on_update=on_update)
+
+    def steps(self, state) -> int:
+        return self.adapter.steps(state)
+
+    def table(self, subsystem: str, state) -> np.ndarray:
+        return self.adapter.action_probs(state, self.features)
+
+    def rollouts(
+        self, subsystem: str, state, starts: np.ndarray, n_per_start: int, horizon: int, seed: int
+    ) -> tuple[np.ndarray, int]:
+        exit_states = self.spec.subsystem(subsystem).exit
+        table = self.table(subsystem, state)
+        return simulate_subtask(self.mdp, table, starts, exit_states, horizon, n_per_start, np.random.default_rng(seed))
+
     def save(self, subsystem: str, state, path: Path, header: dict, extra: dict) -> None:
-        save_policy(
-            path,
-            state,
-            subsystem=header,
-            steps=int(state.steps),
-            algorithm=self.name,
-            config=self.config(),
-            extra=extra,
-        )
+        self.adapter.save(path, state, extra={"spec": header, **extra})
 
     def load(self, subsystem: str, path: Path):
-        state, _ = load_policy(path, self.algo.init(self.env_params[subsystem], 0))
-        return state
+        return self.adapter.load(path, subsystem)
+
+
+def resolve_sb3(layout: Layout, trainer: str, settings: Mapping | None, observation: str = "index") -> dict:
+    """The `sb3` section of a run with trainer sb3:ALGORITHM: every setting written out, and checked by
+    building the algorithm once.  ValueError (one line) when it does not fit, or without SB3."""
+    from vcrl.envs.tabular import tabular_model
+
+    algorithm = sb3_algorithm(trainer)
+    if algorithm is None:
+        raise ValueError(f"{trainer!r} is not an sb3:ALGORITHM trainer")
+    try:
+        t = SB3LabyrinthTrainer(layout, tabular_model(layout), layout.spec(), algorithm, settings, observation)
+    except ValueError as exc:
+        raise ValueError(f"trainer {trainer}: {exc}") from None
+    t.check()
+    return t.config()
 
 
 # -- PPO on egocentric images --------------------------------------------------------------------------

@@ -26,7 +26,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import gymnasium
 import numpy as np
 from gymnasium import spaces
 from minigrid.core.grid import Grid
@@ -38,7 +37,7 @@ from vcrl.envs.layout import Layout, load_layout, start_distribution
 from vcrl.envs.tabular import slip_matrix
 
 OBSERVATIONS = ("state", "index", "onehot", "rgb")
-ENV_ID = "vcrl/Labyrinth-v0"
+ENV_ID = "vcrl/Labyrinth-v0"  # registered with Gymnasium by `import vcrl` (vcrl/registration.py)
 
 
 class LabyrinthEnv(MiniGridEnv):
@@ -205,11 +204,3 @@ class LabyrinthEnv(MiniGridEnv):
         truncated = bool(not terminated and self.step_count >= self.horizon)
         info = {"state": state, "executed_action": int(executed), "lava": on_lava}
         return obs, 1.0 if success else 0.0, terminated, truncated, info
-
-
-def _register() -> None:
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="vcrl.envs.minigrid_env:LabyrinthEnv")
-
-
-_register()

@@ -26,7 +26,7 @@ def _comment(text: str) -> str:
     return re.sub(r"[\r\n\x0b\x0c\x1c-\x1e\x85\u2028\u2029]", " ", text)
 
 
-def to_prism(hlm: HLM, p=None, *, parametric: bool = False) -> str:
+def to_prism(hlm: HLM, p=None, *, parametric: bool = False, note: str | None = None) -> str:
     """The HLM as a PRISM `mdp`; labels "goal" and "fail"; check `Pmax=? [F "goal"]`.
 
     Each subsystem is an action label; its command moves to succ(c) with p_c
@@ -35,12 +35,14 @@ def to_prism(hlm: HLM, p=None, *, parametric: bool = False) -> str:
     the file gives the model of the edited value.  With `parametric` the
     constants are left undefined (`const double p_c;`), for Storm's
     parametric engine or for `-const` on the command line; `p` is then unused.
+    `note` is written as a comment under the header (e.g. what the p_c rest on).
     """
     idents = _identifiers(hlm.names)
     values = None if parametric else hlm.params(p)
     n = hlm.n_states
     lines = [
         "// High-level model exported by vcrl; states are HLM classes, actions are subsystems.",
+        *([f"// {_comment(note)}"] if note else []),
         "mdp",
         "",
     ]

@@ -9,7 +9,16 @@ from vcrl.icrl.backend import (
     PolicyState,
 )
 from vcrl.icrl.config import ICRLConfig
-from vcrl.icrl.loop import ICRL, STATUSES, Recorder, certificate_value, derive_seed, planned, planning_spec
+from vcrl.icrl.loop import (
+    ICRL,
+    STATUSES,
+    Recorder,
+    certificate_value,
+    certified_values,
+    derive_seed,
+    planned,
+    planning_spec,
+)
 from vcrl.icrl.state import LoopState, SubsystemRecord
 from vcrl.icrl.summary import summary
 
@@ -27,6 +36,7 @@ __all__ = [
     "STATUSES",
     "SubsystemRecord",
     "certificate_value",
+    "certified_values",
     "derive_seed",
     "planned",
     "planning_spec",

@@ -66,6 +66,8 @@ class Backend(Protocol):
 
     spec: Spec  # the subsystems (I_c, F_c, T_c), the initial state and the target
     capabilities: frozenset[Capability]
+    policy_suffix: str  # the suffix of its policy files, <subsystem>-<steps><suffix> in the run directory
+    policy: dict  # the certified policy, as summary.json names it: {"trainer": ..., "kind": "sampling" | "greedy"}
 
     def train(
         self, name: str, state: PolicyState | None, n_steps: int, seed: int, on_update: OnUpdate | None = None

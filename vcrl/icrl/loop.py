@@ -97,13 +97,27 @@ def planned(spec: Spec, state: LoopState) -> tuple[HLM, Plan]:
     return hlm, max_reach(hlm, hlm.lower)
 
 
-def hlm_certificate_value(spec: Spec, attempt: Mapping[str, Any]) -> float:
-    """The HLM bound of an attempt, from its recorded counts alone: each route subsystem's minimum
-    per-entry-state Clopper-Pearson bound at the recorded confidence, 0 for the others, and the HLM's
-    maximal reach with those p_c (Theorem 1)."""
+def attempt_bounds(spec: Spec, attempt: Mapping[str, Any]) -> dict[str, float]:
+    """The p_c an attempt certifies, from its recorded counts alone: each route subsystem's minimum
+    per-entry-state Clopper-Pearson bound at the recorded confidence, and 0 for the others."""
     bounds = {name: SubsystemCertificate.from_dict(d).bound for name, d in attempt["subsystems"].items()}
-    hlm = build_hlm(spec.with_estimates({c.name: bounds.get(c.name, 0.0) for c in spec.subsystems}))
+    return {c.name: bounds.get(c.name, 0.0) for c in spec.subsystems}
+
+
+def hlm_certificate_value(spec: Spec, attempt: Mapping[str, Any]) -> float:
+    """The HLM bound of an attempt: the HLM's maximal reach with `attempt_bounds` as p_c (Theorem 1)."""
+    hlm = build_hlm(spec.with_estimates(attempt_bounds(spec, attempt)))
     return max_reach(hlm, hlm.lower).value
+
+
+def certified_values(spec: Spec, state: LoopState, statistical: bool) -> dict[str, float]:
+    """The p_c behind a run's guaranteed success: the exact infima (exact estimator), or the bounds of
+    the passing certification attempt (rollouts estimator; all 0 when none passed)."""
+    if not statistical:
+        return {c.name: float(state.subsystems[c.name].lower_bound) for c in spec.subsystems}
+    attempts = [a for r in state.history for a in r.get("certifications", [])]
+    passing = next((a for a in attempts if a["passed"]), None)
+    return attempt_bounds(spec, passing) if passing is not None else {c.name: 0.0 for c in spec.subsystems}
 
 
 def certificate_value(spec: Spec, attempt: Mapping[str, Any]) -> float:
@@ -116,7 +130,13 @@ def certificate_value(spec: Spec, attempt: Mapping[str, Any]) -> float:
 
 
 class ICRL:
-    """Algorithm 1 over a backend; `run` continues from `state` (a fresh LoopState, or a resumed one)."""
+    """Algorithm 1 over a backend; `run` continues from `state` (a fresh LoopState, or a resumed one).
+
+    `on_event` receives one dict per event, its kind in `event`: `train`
+    (iteration, subsystem, steps, requirement) before a training, `iteration`
+    (record) after it, `capped` (subsystem, steps, value, requirement),
+    `replan` (before, after), `certification` (attempt) and `end` (status,
+    reason, iteration)."""
 
     def __init__(
         self,
@@ -401,6 +421,7 @@ class ICRL:
         state.elapsed_s = time.perf_counter() - t_start
         if self.recorder is not None:
             self.recorder.checkpoint(state, {}, be)
+        self._emit("end", status=state.status, reason=state.reason, iteration=state.iteration)
         return state
 
     def _evaluate(

@@ -34,8 +34,12 @@ def guarantee_statement(state: LoopState, config: ICRLConfig) -> str:
     )
 
 
-def summary(state: LoopState, config: ICRLConfig, spec: Spec, delta: float, exact: bool) -> dict:
-    """The outcome; `exact` says whether the backend verified exactly (Capability.EXACT)."""
+def summary(
+    state: LoopState, config: ICRLConfig, spec: Spec, delta: float, exact: bool, policy: dict | None = None
+) -> dict:
+    """The outcome; `exact` says whether the backend verified exactly (Capability.EXACT); `policy` names the
+    certified policy ({"trainer": "sb3:DQN", "kind": "greedy"}: its trainer, and whether its table is the
+    distribution actions are sampled from or a greedy one-hot choice), None where the backend does not say."""
     last = state.history[-1] if state.history else None
     reqs = last["requirements"] if last else {}
     subs = {}
@@ -84,5 +88,6 @@ def summary(state: LoopState, config: ICRLConfig, spec: Spec, delta: float, exac
         "self_check": dict(state.self_check) if statistical and exact else None,
         "empirical_success": last["empirical_success"] if last else None,
         "exact_success": (last["exact_success"] if last else None) if exact else None,
+        "policy": dict(policy) if policy is not None else None,
         "subsystems": subs,
     }

@@ -23,7 +23,9 @@ OnUpdate = Callable[[dict[str, float]], None]
 class Trainer(Protocol):
     """What a backend needs from a learner: train, count steps, persist."""
 
-    name: str  # recorded in policy files ("ppo", "optimal", ...)
+    name: str  # recorded in policy files ("ppo", "optimal", "sb3:PPO", ...)
+    kind: str  # the policy it certifies: "sampling" (the table actions are drawn from) or "greedy" (one-hot rows)
+    policy_suffix: str  # its policy files' suffix (".npz"; SB3: ".json", the sidecar of the model's .zip)
 
     def train(
         self, subsystem: str, state: Any | None, n_steps: int, seed: int, on_update: OnUpdate | None = None

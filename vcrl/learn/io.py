@@ -39,7 +39,11 @@ SCHEMA_VERSION = 2
 
 
 class PolicyFileError(ValueError):
-    """A policy file is missing, corrupt, of another format version, or does not fit the trainer."""
+    """A policy file is missing, corrupt, of another format version, or does not fit the trainer (`misfit`)."""
+
+    def __init__(self, message: str, *, misfit: bool = False):
+        super().__init__(message)
+        self.misfit = misfit  # a readable policy file of this version whose structure is not the trainer's
 
 
 def _flatten(state):
@@ -129,7 +133,7 @@ def load_policy(path: str | Path, template: Any) -> tuple[Any, dict]:
     meta, data = _read(path)
     paths, leaves = _flatten(template)
     if meta.get("paths") != paths:
-        raise PolicyFileError(f"{path} does not fit this trainer: its parameter structure differs")
+        raise PolicyFileError(f"{path} does not fit this trainer: its parameter structure differs", misfit=True)
     raw = jax.tree_util.tree_leaves(template)
     out = []
     try:
@@ -138,7 +142,8 @@ def load_policy(path: str | Path, template: Any) -> tuple[Any, dict]:
             if arr.shape != ref.shape or arr.dtype != ref.dtype:
                 raise PolicyFileError(
                     f"{path} does not fit this trainer: {paths[i]} has shape {arr.shape} {arr.dtype}, "
-                    f"expected {ref.shape} {ref.dtype}"
+                    f"expected {ref.shape} {ref.dtype}",
+                    misfit=True,
                 )
             # a NumPy leaf stays NumPy (JAX would make a float64 table float32); the rest become JAX arrays
             out.append(np.array(arr) if isinstance(raw[i], np.ndarray) else jnp.asarray(arr))

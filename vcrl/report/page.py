@@ -1,8 +1,9 @@
 """The run report: Figure 4 (success over training, training schedule), Table 1, the route, the numbers.
 
 `write_report(run_dir)` reads a run directory and writes plots/*.png and
-plots/*.svg with matplotlib, then a self-contained report.html (the PNGs are
-embedded as data URIs).  Plotting lives here, outside the core stages.
+plots/*.svg with matplotlib (the figures are `vcrl.report.figures`, re-exported
+here), then a self-contained report.html (the PNGs are embedded as data URIs).
+Plotting lives in vcrl.report, outside the core stages.
 """
 
 from __future__ import annotations
@@ -11,137 +12,20 @@ import base64
 import html
 from pathlib import Path
 
-from vcrl import yamlio
+import yaml
+
 from vcrl.atomic import write_atomic
-from vcrl.rundir import RunDir
+from vcrl.report.figures import config_layout, plot_route, plot_schedule, plot_success
+from vcrl.rundir import RunDir, RunDirError
+from vcrl.spec import SpecError
+
+__all__ = ["plot_route", "plot_schedule", "plot_success", "plot_views", "write_report"]
 
 
 def _load(run: Path) -> tuple[dict, list[dict], dict]:
     """The run's records, each checked for its schema version (RunDirError otherwise)."""
     rundir = RunDir.open(run)
     return rundir.config(), rundir.iterations(), rundir.summary() or {}
-
-
-def _save(fig, plots: Path, name: str) -> Path:
-    png = plots / f"{name}.png"
-    fig.savefig(png, dpi=110, bbox_inches="tight")
-    fig.savefig(plots / f"{name}.svg", bbox_inches="tight")
-    return png
-
-
-def plot_success(history: list[dict], delta: float, plots: Path) -> Path:
-    """Figure 4 left: required, empirical, HLM-predicted and guaranteed task success, and each subsystem's curve."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    steps = [h["total_steps"] for h in history]
-    fig, (ax, bx) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
-    ax.axhline(1 - delta, color="tab:red", ls="--", label=f"required ({1 - delta:.2f})")
-    emp = [h["empirical_success"] for h in history]
-    ax.plot(steps, [e["mean"] for e in emp], color="black", label="empirical (rollouts)")
-    ax.fill_between(steps, [e["lower"] for e in emp], [e["upper"] for e in emp], color="black", alpha=0.15)
-    ax.plot(
-        steps,
-        [h["predicted_success"] for h in history],
-        color="tab:blue",
-        ls=":",
-        label="HLM predicted (point estimates)",
-    )
-    ax.plot(steps, [h["guaranteed_success"] for h in history], color="tab:green", label="guaranteed (Theorem 1)")
-    if any(h.get("planned_success", h["guaranteed_success"]) != h["guaranteed_success"] for h in history):
-        # rollouts mode: the loop plans with working values, which are not a guarantee
-        ax.plot(
-            steps,
-            [h["planned_success"] for h in history],
-            color="tab:olive",
-            ls="--",
-            label="planned (working values, not certified)",
-        )
-    if any(h.get("exact_success") is not None for h in history):
-        ax.plot(steps, [h.get("exact_success") for h in history], color="tab:purple", ls="-.", label="exact composite")
-    ax.set_ylabel("task success")
-    ax.set_ylim(-0.02, 1.02)
-    ax.legend(loc="lower right", fontsize=8)
-    names = list(history[-1]["subsystems"]) if history else []
-    for n in names:
-        vals = [h["subsystems"][n]["lower_bound"] for h in history]
-        if max(vals) > 0:
-            bx.plot(steps, vals, label=n)
-    bx.set_xlabel("training steps")
-    bx.set_ylabel("certified subsystem success")
-    bx.set_ylim(-0.02, 1.02)
-    if bx.lines:  # no curve when nothing was trained: a legend would only warn
-        bx.legend(ncol=4, fontsize=7, loc="lower right")
-    png = _save(fig, plots, "success")
-    plt.close(fig)
-    return png
-
-
-def plot_schedule(history: list[dict], plots: Path) -> Path:
-    """Figure 4 right: which subsystem was trained at each iteration."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = list(history[-1]["subsystems"]) if history else []
-    fig, ax = plt.subplots(figsize=(8, 3.2))
-    for h in history:
-        if h["trained"] is None:
-            continue
-        y = names.index(h["trained"])
-        ax.barh(y, h["steps_trained"], left=h["total_steps"] - h["steps_trained"], color=f"C{y % 10}")
-    ax.set_yticks(range(len(names)), names)
-    ax.set_xlabel("training steps")
-    ax.set_title("training schedule")
-    png = _save(fig, plots, "schedule")
-    plt.close(fig)
-    return png
-
-
-def plot_route(config: dict, route: list[str], plots: Path) -> Path | None:
-    """The final route drawn on the labyrinth: each subsystem as an arrow from its entry to its exit."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from vcrl.envs.layout import layout_from_dict
-
-    try:
-        lay = layout_from_dict(yamlio.load(config["layout"]["text"]), source=config["layout"]["source"])
-    except Exception:  # a report should not fail on a layout it cannot draw
-        return None
-    colours = {
-        "#": (0.25, 0.25, 0.25),
-        "L": (1.0, 0.55, 0.1),
-        "G": (0.3, 0.8, 0.3),
-        "S": (0.6, 0.8, 1.0),
-        "D": (0.85, 0.75, 0.55),
-    }
-    img = np.ones((lay.height, lay.width, 3))
-    for y, row in enumerate(lay.rows):
-        for x, ch in enumerate(row):
-            img[y, x] = colours.get(ch, (1, 1, 1))
-    fig, ax = plt.subplots(figsize=(5, 5))
-    ax.imshow(img, interpolation="nearest")
-    for k, name in enumerate(route):
-        c = lay.subsystem(name)
-        ((x0, y0, _),) = [next(iter(sorted(c.entry)))]
-        xs = [s[0] for s in c.exit]
-        ys = [s[1] for s in c.exit]
-        x1, y1 = float(np.mean(xs)), float(np.mean(ys))
-        ax.annotate("", (x1, y1), (x0, y0), arrowprops={"arrowstyle": "->", "color": f"C{k % 10}", "lw": 2.5})
-        ax.text((x0 + x1) / 2, (y0 + y1) / 2, name, color=f"C{k % 10}", fontsize=10, weight="bold")
-    ax.set_xticks([])
-    ax.set_yticks([])
-    ax.set_title("route: " + " → ".join(route) if route else "no route")
-    png = _save(fig, plots, "route")
-    plt.close(fig)
-    return png
 
 
 def plot_views(config: dict, route: list[str], plots: Path) -> Path | None:
@@ -201,11 +85,26 @@ def write_report(run_dir: str | Path) -> Path:
     plots = run / "plots"
     plots.mkdir(exist_ok=True)
     delta = summary.get("delta", config["loop"].get("delta") or 0.05)
+    # the figures of an unfinished run say so; its route is the one planned last
+    running = None if summary.get("status") else status
+    route = summary.get("path", []) if summary else (history[-1]["planned_route"] if history else [])
+    if config["layout"].get("kind") == "system":  # a system file has no map: colours by the records' order
+        names = list(history[-1]["subsystems"]) if history else []
+    else:  # colours by the layout's subsystem order, the same in every figure
+        try:
+            names = list(config_layout(config).names)
+        except (SpecError, yaml.YAMLError) as exc:  # LayoutError is a SpecError
+            raise RunDirError(
+                f"{run / 'config.yaml'}: its layout does not load: {' '.join(str(exc).split())}"
+            ) from None
     figs = []
     if history:
-        figs += [plot_success(history, delta, plots), plot_schedule(history, plots)]
-    route_png = plot_route(config, summary.get("path", []), plots)
-    views_png = plot_views(config, summary.get("path", []), plots)
+        figs += [
+            plot_success(history, delta, plots, names=names, status=running, statistical=statistical),
+            plot_schedule(history, plots, names=names, status=running),
+        ]
+    route_png = plot_route(config, route, plots, history, status=running)
+    views_png = plot_views(config, route, plots)
 
     # Table 1: requirements before and after each refinement (each change of the planned route)
     refinements, last = [], None
@@ -281,7 +180,7 @@ th{{background:#f3f3f3}}td:first-child{{text-align:left}}img{{max-width:100%}}</
 <h2>Training schedule (Figure 4, right)</h2>{_img(figs[1] if len(figs) > 1 else None)}
 <h2>Subtask requirements at each refinement (Table 1)</h2>{t1}
 <h2>Subsystems</h2>{t_sub}
-<h2>Final route</h2>{_img(route_png)}
+<h2>{"Route planned so far" if running else "Final route"}</h2>{_img(route_png)}
 {f"<h2>Egocentric image observations (the policies' input)</h2>{_img(views_png)}" if views_png else ""}
 </body></html>
 """

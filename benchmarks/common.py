@@ -1,0 +1,81 @@
+"""Helpers shared by the benchmark scripts: child processes measured alone, machine facts, markdown tables."""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def child_env(jax_cache: str | None = None) -> dict:
+    """The environment of a measured child: CPU JAX, this checkout first, and no compilation cache unless given."""
+    env = dict(os.environ)
+    env.setdefault("JAX_PLATFORMS", "cpu")
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    for k in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
+        env.pop(k, None)
+    if jax_cache:
+        env["JAX_COMPILATION_CACHE_DIR"] = jax_cache
+    return env
+
+
+def run_child(
+    cmd: list[str], stdout: Path, stderr: Path, env: dict | None = None, timeout: float | None = None
+) -> tuple[int, float, float]:
+    """Run one process; (exit status, wall seconds, peak RSS MiB of that process alone, from os.wait4)."""
+    with open(stdout, "w") as fo, open(stderr, "w") as fe:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=fo, stderr=fe, env=env or child_env(), cwd=REPO)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            pid, status, ru = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            if deadline is not None and time.monotonic() > deadline:
+                proc.kill()
+                pid, status, ru = os.wait4(proc.pid, 0)
+                break
+            time.sleep(0.05)
+        wall = time.perf_counter() - t0
+    return os.waitstatus_to_exitcode(status), wall, ru.ru_maxrss / 1024.0  # ru_maxrss is in KiB on Linux
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def git_rev() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True)
+        return out.stdout.strip() or "unknown"
+    except OSError:
+        return "unknown"
+
+
+def fmt(x, nd: int = 4) -> str:
+    """A table cell: '-' for None, yes/NO for booleans, thousands separators for integers."""
+    if x is None:
+        return "-"
+    if isinstance(x, bool):
+        return "yes" if x else "NO"
+    if isinstance(x, float):
+        return f"{x:.{nd}f}"
+    if isinstance(x, int):
+        return f"{x:,}"
+    return str(x)
+
+
+def table(header: list[str], rows: list[list]) -> str:
+    """A markdown table."""
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    return "\n".join(out + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows])

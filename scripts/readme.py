@@ -1,0 +1,380 @@
+"""Regenerate the README's numbers, figures and command reference from their sources.
+
+One source of truth each: the benchmark tables committed under
+`benchmarks/results/`, the seed-0 run records in
+`benchmarks/results/labyrinth-seed0/` (written by `bench_icrl.py --keep`),
+and the CLI's own parser.  The README holds generated blocks between
+
+    <!-- generated: NAME (scripts/readme.py) -->
+    ...
+    <!-- end: NAME -->
+
+and nothing else in it is touched.  `tests/test_readme.py` renders every
+block again and fails when the README differs (drift), and checks that the
+figures were drawn from the committed records.
+
+    python scripts/readme.py            # rewrite README.md and docs/img/*.png
+    python scripts/readme.py --check    # exit 1 if README.md is not current (what the test does)
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import re
+import sys
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+README = REPO / "README.md"
+RESULTS = REPO / "benchmarks" / "results"
+SEED0 = RESULTS / "labyrinth-seed0"
+FIGURES = {
+    "success": REPO / "docs" / "img" / "labyrinth-success.png",
+    "route": REPO / "docs" / "img" / "labyrinth-route.png",
+}
+SOURCE_KEY = "vcrl-source-sha256"  # PNG text chunk: the sha256 of the records a figure was drawn from
+BLOCK = re.compile(
+    r"<!-- generated: (?P<name>[\w-]+) \(scripts/readme.py\) -->\n(?P<body>.*?)<!-- end: (?P=name) -->", re.S
+)
+
+
+# ---------------------------------------------------------------- reading the results
+
+
+def md_tables(path: Path) -> list[list[dict[str, str]]]:
+    """Every markdown table of a results file, as rows of {header: cell}."""
+    tables, current, header = [], [], None
+    for line in path.read_text().splitlines() + [""]:
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if header is None:
+                header = cells
+            elif not all(set(c) <= set("-: ") for c in cells):
+                current.append(dict(zip(header, cells, strict=True)))
+        elif header is not None:
+            tables.append(current)
+            current, header = [], None
+    return tables
+
+
+def number(cell: str) -> float:
+    return float(re.sub(r"[^\d.\-]", "", cell.split()[0].replace(",", "")))
+
+
+def quantity(table: list[dict[str, str]], name: str) -> str:
+    return next(r["value"] for r in table if r["quantity"] == name)
+
+
+def seed0_records() -> tuple[dict, list[dict], dict]:
+    import yaml
+
+    config = yaml.safe_load((SEED0 / "config.yaml").read_text())
+    history = [json.loads(x) for x in (SEED0 / "iterations.jsonl").read_text().splitlines() if x.strip()]
+    summary = json.loads((SEED0 / "summary.json").read_text())
+    return config, history, summary
+
+
+def records_digest() -> str:
+    h = hashlib.sha256()
+    for name in ("config.yaml", "iterations.jsonl", "summary.json"):
+        h.update((SEED0 / name).read_bytes())
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------- the blocks
+
+
+def block_labyrinth() -> str:
+    """What `vcrl run labyrinth` does over seeds 0-9, from icrl-10-seeds.md and monolithic.md."""
+    per_seed, summary = md_tables(RESULTS / "icrl-10-seeds.md")[:2]
+    n = len(per_seed)
+    satisfied = sum(r["status"] == "satisfied" for r in per_seed)
+    c4 = {int(r["seed"]): number(r["c4 exact / σ*"]) for r in per_seed}
+    sigma = number(per_seed[0]["c4 exact / σ*"].split("/")[1])
+    learned = [v for v in c4.values() if v > 0.5]
+    stuck = sorted(s for s, v in c4.items() if v <= 0.5)
+    capped = all("capped" in r["c4 exact / σ*"] for r in per_seed)
+    first = {r["first plan"] for r in per_seed}
+    final = {r["final route"] for r in per_seed}
+    steps_med, steps_max = quantity(summary, "training steps: median / max").split(" / ")
+    wall_med = quantity(summary, "wall time s (whole process): median / max").split(" / ")[0]
+    mono = [r for r in md_tables(RESULTS / "monolithic.md")[0] if r["variant"].startswith("default")]
+    mono_ok = [r for r in mono if r["status"] == "satisfied"]
+    mono_steps = sorted(number(r["training steps"]) for r in mono_ok)
+    mono_fail = [r for r in mono if r["status"] != "satisfied"]
+    mono_final = [f"{number(r['exact task success']):.2f}" for r in mono_fail]
+    stuck_text = (
+        f"; on seed{'s' if len(stuck) > 1 else ''} {', '.join(map(str, stuck))} PPO never solves c4 (exact "
+        f"{', '.join(f'{c4[s]:.4f}' for s in stuck)})"
+        if stuck
+        else ""
+    )
+    return (
+        f"On the built-in labyrinth with the paper's PPO settings the run behaves as the paper describes: the first "
+        f"plan takes the {'/'.join(sorted(first))} route c0, c4, c5, c9; PPO gets c4 (the lava room) to "
+        f"{min(learned):.2f}-{max(learned):.2f} on {len(learned)} of {n} seeds{stuck_text}, against a "
+        f"requirement of 0.987 and sigma* = {sigma:.4f} (the best any policy can do); c4 is "
+        f"{'capped on every seed' if capped else 'capped'} after N_max = 500k steps, the refinement moves to the "
+        f"{'/'.join(sorted(final))} route c1, c3, c8, c10, c11, and the run ends `satisfied`.  Over seeds 0-{n - 1} on "
+        f"a 2-core CPU: {satisfied} of {n} satisfied, median {steps_med} training steps (max {steps_max}), median "
+        f"{wall_med} s wall time for the whole process (`benchmarks/bench_icrl.py`; table in "
+        f"`benchmarks/results/icrl-10-seeds.md`).  The monolithic PPO baseline (`vcrl baseline monolithic "
+        f"labyrinth`, 1600-step episodes) is bimodal here: {len(mono_ok)} of {len(mono)} seeds reach 0.95 within "
+        f"{mono_steps[0] / 1e3:,.0f}k-{mono_steps[-1] / 1e3:,.0f}k steps; the other {len(mono_fail)} are still below it "
+        f"after {number(mono_fail[0]['training steps']) / 1e6:.0f}M steps "
+        f"({' and '.join(mono_final)}) "
+        f"(`benchmarks/results/monolithic.md`).\n"
+    )
+
+
+def block_figure() -> str:
+    """The hero figure's caption: what the committed seed-0 run shows."""
+    _, history, summary = seed0_records()
+    cap = next((r for r in history if r["subsystems"]["c4"]["capped"]), None)
+    return (
+        f"![task success over training](docs/img/labyrinth-success.png)\n\n"
+        f"*Seed 0 (`benchmarks/results/labyrinth-seed0/`, drawn by `scripts/readme.py`): "
+        f"{summary['status']} after {summary['iterations']} iterations and {summary['total_steps']:,} training steps, "
+        f"guaranteed {summary['guaranteed_success']:.4f}, exact {summary['exact_success']:.4f}"
+        + (
+            f"; c4 capped at iteration {cap['iteration']} with exact {cap['subsystems']['c4']['exact']:.4f}"
+            if cap
+            else ""
+        )
+        + ".*\n"
+    )
+
+
+def block_estimators() -> str:
+    rows = md_tables(RESULTS / "estimators.md")[1]
+    by = {r["mode"]: r for r in rows}
+    ex, ro = by["exact"], by["rollouts"]
+    return (
+        f"On the labyrinth over seeds 0-9 (`benchmarks/results/estimators.md`) both estimators end satisfied "
+        f"({ex['satisfied']} exact, {ro['satisfied']} rollouts), with median {ro['median training']} training "
+        f"steps in rollouts mode (exact: {ex['median training']}) and a median {ro['median certification']} "
+        f"certification rollout steps; every certified bound lay below the exact value "
+        f"({ro['self-check violations']} violated).\n"
+    )
+
+
+def block_certificate() -> str:
+    rows = md_tables(RESULTS / "certificate.md")[0]
+    false = next(r for r in rows if "all false certificates" in r["quantity"])
+    old = next(r for r in rows if r["quantity"].startswith("negative control"))
+    pos = next(r for r in rows if r["quantity"].startswith("positive control"))
+    return (
+        f"Tested by coverage (`tests/test_certificate.py`, and `benchmarks/bench_certificate.py` for the table in "
+        f"`benchmarks/results/certificate.md`): whole runs with a fixed policy whose requirement is 1e-9 above its "
+        f"true success, so that every `satisfied` is false.  Over {false['runs'].split('/')[1].strip()} runs "
+        f"{false['rate']} of them ended `satisfied` ({false['95% interval']}, allowed 0.05); the old rule of "
+        f"stopping at the first bound above 1 - delta, the negative control, did so in {old['rate']}; the "
+        f"positive control (requirement 0.05 below) was satisfied in {pos['runs'].replace(' ', '')}.\n"
+    )
+
+
+def block_fourrooms() -> str:
+    """ICRL on MiniGrid's FourRooms over ICRL seeds, from fourrooms.md."""
+    per_seed, summary = md_tables(RESULTS / "fourrooms.md")[:2]
+    ok = sum(r["goal"] == "yes" for r in per_seed)
+    routes = quantity(summary, "routes")
+    steps_med, steps_max = quantity(summary, "training steps: median / max").split(" / ")
+    wall_med = quantity(summary, "wall time s (whole process): median / max").split(" / ")[0]
+    return (
+        f"Over ICRL seeds {per_seed[0]['seed']}-{per_seed[-1]['seed']} with vcrl's JAX PPO "
+        f"(`benchmarks/results/fourrooms.md`): {ok} of {len(per_seed)} satisfied with exact verification and "
+        f"exact >= guaranteed, median {steps_med} training steps (max {steps_max}), median {wall_med} s for the "
+        f"whole process; routes: {routes}.\n"
+    )
+
+
+def block_sb3() -> str:
+    """SB3's PPO beside vcrl's JAX PPO on the labyrinth, from sb3-icrl.md."""
+    per_run, medians = md_tables(RESULTS / "sb3-icrl.md")[:2]
+    by = {r["trainer"]: r for r in medians}
+    sb3, jax = by["sb3:PPO"], by["ppo"]
+    ok = [r["seed"] for r in per_run if r["trainer"] == "sb3:PPO" and r["status"] == "satisfied"]
+    bad = [f"{r['seed']} ({r['status']})" for r in per_run if r["trainer"] == "sb3:PPO" and r["status"] != "satisfied"]
+    ratio = number(jax["train steps/s"]) / number(sb3["train steps/s"])
+    return (
+        f"On the labyrinth with the paper's settings (`benchmarks/results/sb3-icrl.md`, side by side in one run) "
+        f"SB3's PPO trained {ratio:.1f}x slower than vcrl's JAX PPO ({sb3['train steps/s']} against "
+        f"{jax['train steps/s']} steps/s, medians) and ended satisfied on {sb3['satisfied']} of {sb3['runs']} seeds "
+        f"({', '.join(ok)})" + (f"; not on seed {', '.join(bad)}" if bad else "") + ".\n"
+    )
+
+
+#: an example for every command and flag of the CLI; the reference block fails to render without one
+EXAMPLES: dict[tuple[str, str], str] = {
+    ("run", "layout"): "vcrl run examples/frozenlake.yaml",
+    ("run", "--seed"): "vcrl run labyrinth --seed 3",
+    ("run", "--out"): "vcrl run labyrinth --out runs/s3",
+    ("run", "--delta"): "vcrl run examples/two-rooms.yaml --delta 0.1",
+    ("run", "--config"): "vcrl run labyrinth --config runs/s3/config.yaml",
+    ("run", "--trainer"): "vcrl run labyrinth --trainer optimal",
+    ("run", "--observation"): "vcrl run labyrinth --observation xyd",
+    ("run", "--tile-size"): "vcrl run labyrinth-pixels --tile-size 8",
+    ("run", "--resume"): "vcrl run --resume runs/s3",
+    ("run", "--json"): "vcrl run labyrinth --json > summary.json",
+    ("run", "--no-report"): "vcrl run labyrinth --no-report",
+    ("verify", "dir"): "vcrl verify runs/s3",
+    ("verify", "--rollouts"): "vcrl verify runs/s3 --rollouts 1000",
+    ("verify", "--seed"): "vcrl verify runs/s3 --rollouts 1000 --seed 1",
+    ("verify", "--json"): "vcrl verify runs/s3 --json",
+    ("verify", "--prism"): "vcrl verify runs/s3 --prism certified.prism",
+    ("verify", "--parametric"): "vcrl verify runs/s3 --prism open.prism --parametric",
+    ("report", "dir"): "vcrl report runs/s3",
+    ("report", "--prism"): "vcrl report runs/s3 --prism certified.prism",
+    ("report", "--parametric"): "vcrl report runs/s3 --prism open.prism --parametric",
+    ("plan", "spec"): "vcrl plan labyrinth",
+    ("plan", "--delta"): "vcrl plan labyrinth --delta 0.1",
+    ("plan", "--solver"): "vcrl plan labyrinth --solver scip",
+    ("plan", "--json"): "vcrl plan labyrinth --json",
+    ("plan", "--prism"): "vcrl plan labyrinth --prism hlm.prism",
+    ("plan", "--parametric"): "vcrl plan labyrinth --prism hlm.prism --parametric",
+    ("baseline monolithic", "layout"): "vcrl baseline monolithic labyrinth",
+    ("baseline monolithic", "--max-steps"): "vcrl baseline monolithic labyrinth --max-steps 3000000",
+    ("baseline monolithic", "--seed"): "vcrl baseline monolithic labyrinth --seed 2",
+    ("baseline monolithic", "--delta"): "vcrl baseline monolithic labyrinth --delta 0.1",
+    ("baseline monolithic", "--config"): "vcrl baseline monolithic labyrinth --config ppo.yaml",
+    ("baseline monolithic", "--json"): "vcrl baseline monolithic labyrinth --json",
+    ("env export-mdp", "layout"): "vcrl env export-mdp labyrinth",
+    ("env export-mdp", "--json"): "vcrl env export-mdp labyrinth --prism mdp.prism --json",
+    ("env export-mdp", "--prism"): "vcrl env export-mdp labyrinth --prism mdp.prism",
+    ("env show", "layout"): "vcrl env show examples/two-rooms.yaml",
+    ("env show", "--png"): "vcrl env show labyrinth --png map.png",
+}
+
+
+def commands() -> list[tuple[str, str, argparse.ArgumentParser]]:
+    """Every leaf command of the CLI, (name, help, parser), in the parser's order."""
+    sys.path.insert(0, str(REPO))
+    from vcrl.cli import build_parser
+
+    out = []
+
+    def walk(prefix: str, text: str, parser: argparse.ArgumentParser) -> None:
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs:
+            out.append((prefix, text, parser))
+            return
+        helps = {c.dest: c.help or "" for c in subs[0]._choices_actions}
+        for name, child in subs[0].choices.items():
+            walk(f"{prefix} {name}".strip(), helps.get(name, ""), child)
+
+    walk("", "", build_parser())
+    return out
+
+
+def options(parser: argparse.ArgumentParser) -> list[tuple[str, str, str]]:
+    """(name, metavar or choices, help) of each argument but --help."""
+    out = []
+    for a in parser._actions:
+        if isinstance(a, argparse._HelpAction):
+            continue
+        name = a.option_strings[-1] if a.option_strings else a.dest
+        if a.choices:
+            what = "\\|".join(map(str, a.choices))  # a | inside a table cell, even in code, must be escaped
+        elif a.nargs == 0:
+            what = ""
+        else:
+            what = a.metavar or ("N" if a.type not in (None, str) else a.dest.upper())
+        out.append((name, what, (a.help or "").replace("|", "\\|")))
+    return out
+
+
+def block_commands() -> str:
+    """The command reference: every command and flag, its help and an example (from vcrl.cli's parser)."""
+    lines = []
+    for name, text, parser in commands():
+        lines += [f"**`vcrl {name}`**: {text}", "", "| argument | meaning | example |", "|---|---|---|"]
+        for opt, what, meaning in options(parser):
+            if (name, opt) not in EXAMPLES:
+                raise KeyError(f"scripts/readme.py: no example for `vcrl {name} {opt}`; add one to EXAMPLES")
+            shown = f"`{opt} {what}`" if what and opt.startswith("-") else f"`{opt}`"
+            lines.append(f"| {shown} | {meaning} | `{EXAMPLES[(name, opt)]}` |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+BLOCKS: dict[str, Callable[[], str]] = {
+    "labyrinth": block_labyrinth,
+    "figure": block_figure,
+    "estimators": block_estimators,
+    "certificate": block_certificate,
+    "fourrooms": block_fourrooms,
+    "sb3": block_sb3,
+    "commands": block_commands,
+}
+
+
+def render(text: str) -> str:
+    """The README with every generated block rendered from its source."""
+    names = [m["name"] for m in BLOCK.finditer(text)]
+    unknown = set(names) - set(BLOCKS)
+    if unknown or len(names) != len(set(names)):
+        raise ValueError(f"README blocks {sorted(names)}: unknown {sorted(unknown)} or repeated")
+
+    def body(m: re.Match) -> str:
+        return f"<!-- generated: {m['name']} (scripts/readme.py) -->\n{BLOCKS[m['name']]()}<!-- end: {m['name']} -->"
+
+    return BLOCK.sub(body, text)
+
+
+# ---------------------------------------------------------------- the figures
+
+
+def draw_figures() -> None:
+    """docs/img/labyrinth-success.png and labyrinth-route.png from the seed-0 records, tagged with their sha256."""
+    sys.path.insert(0, str(REPO))
+    from PIL import Image, PngImagePlugin
+
+    from vcrl.report.page import plot_route, plot_success
+
+    config, history, summary = seed0_records()
+    digest = records_digest()
+    with tempfile.TemporaryDirectory() as tmp:
+        drawn = {
+            "success": plot_success(history, summary["delta"], Path(tmp)),
+            "route": plot_route(config, summary["path"], Path(tmp), history=history),
+        }
+        for key, png in drawn.items():
+            assert png is not None, f"the {key} figure could not be drawn"
+            info = PngImagePlugin.PngInfo()
+            info.add_text(SOURCE_KEY, digest)
+            with Image.open(png) as im:
+                im.save(FIGURES[key], pnginfo=info)
+
+
+def figure_source(path: Path) -> str | None:
+    """The records digest a README figure was drawn from (None if it carries none)."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return im.text.get(SOURCE_KEY)  # type: ignore[attr-defined]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--check", action="store_true", help="exit 1 if README.md or a figure is not current")
+    args = ap.parse_args(argv)
+    text = README.read_text()
+    new = render(text)
+    if args.check:
+        stale = [k for k, p in FIGURES.items() if figure_source(p) != records_digest()]
+        if new != text or stale:
+            print(f"README.md is not current{f' (figures {stale})' if stale else ''}: run python scripts/readme.py")
+            return 1
+        return 0
+    draw_figures()
+    README.write_text(new)
+    print(f"wrote {README.relative_to(REPO)} and {', '.join(str(p.relative_to(REPO)) for p in FIGURES.values())}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
