@@ -152,6 +152,9 @@ def test_bad_system_files_give_one_line(tmp_path):
         "unknown region": ({"target": "gaol"}, "target names region 'gaol'"),
         "unknown key": ({"horizn": 10}, "horizn (did you mean horizon?)"),
         "no model": ({"model": None}, "model must be one of toy-text, minigrid"),
+        "delta not a number": ({"delta": "small"}, "delta must be a number in [0, 1], got 'small'"),
+        "kwargs not a mapping": ({"env": {"id": "FrozenLake-v1", "kwargs": [1]}}, "env kwargs must be a mapping"),
+        "regions not a mapping": ({"regions": [1, 2]}, "regions must be a mapping"),
     }
     for what, (change, message) in cases.items():
         path = write_yaml(tmp_path / f"{what.replace(' ', '-')}.yaml", {**base, **change})

@@ -131,6 +131,8 @@ def make_env(env: Mapping[str, Any], source: str, **extra: Any) -> Any:
     """The Gymnasium environment a system file names (id or factory, with kwargs)."""
     import gymnasium
 
+    if not isinstance(env.get("kwargs") or {}, Mapping):
+        raise SystemFileError(f"{source}: env kwargs must be a mapping, got {env['kwargs']!r}")
     kwargs = {**dict(env.get("kwargs") or {}), **extra}
     if "factory" in env:
         factory = import_path(env["factory"], "env factory", source)
@@ -230,7 +232,9 @@ def system_from_dict(data: Mapping, source: str, delta: float | None = None) -> 
             f"{source}: model must be one of {', '.join(MODELS)} (exact verification needs the environment's model), "
             f"got {model!r}"
         )
-    regions_raw = _keys(data.get("regions") or {}, set(map(str, data.get("regions") or {})), "regions", source)
+    regions_raw = data.get("regions") or {}
+    if not isinstance(regions_raw, Mapping):
+        raise SystemFileError(f"{source}: regions must be a mapping of names to regions")
     for key in ("target", "failure", "initial"):
         if data.get(key) is not None and data[key] not in regions_raw:
             raise SystemFileError(f"{source}: {key} names region {data[key]!r}, which is not defined under regions")
@@ -251,7 +255,7 @@ def system_from_dict(data: Mapping, source: str, delta: float | None = None) -> 
             )
         (initial,) = initial_set
     else:
-        initial = _reset_state(model, env, seed, source)
+        initial = _reset_state(model, env, seed)
     horizon = data.get("horizon", 100)
     subs = []
     raw_subs = data.get("subsystems")
@@ -264,8 +268,12 @@ def system_from_dict(data: Mapping, source: str, delta: float | None = None) -> 
             if c.get(side) not in regions:
                 raise SystemFileError(f"{source}: subsystem '{cname}': {side} {c.get(side)!r} is not a region")
         subs.append(Subsystem(cname, regions[c["entry"]], regions[c["exit"]], c.get("horizon", horizon)))
-    task_delta = float(data.get("delta", 0.05)) if delta is None else float(delta)
-    spec = Spec(Task(initial, regions[data["target"]], task_delta), tuple(subs), {"name": name, "system": source})
+    task_delta = data.get("delta", 0.05) if delta is None else delta
+    if isinstance(task_delta, bool) or not isinstance(task_delta, int | float):
+        raise SystemFileError(f"{source}: delta must be a number in [0, 1], got {task_delta!r}")
+    spec = Spec(
+        Task(initial, regions[data["target"]], float(task_delta)), tuple(subs), {"name": name, "system": source}
+    )
     try:
         validate(spec)
     except SpecError as exc:
@@ -273,7 +281,7 @@ def system_from_dict(data: Mapping, source: str, delta: float | None = None) -> 
     return System(name, source, env_spec, model, mdp, spec, regions, data.get("slip"))
 
 
-def _reset_state(model: str, env: Any, seed: int, source: str):
+def _reset_state(model: str, env: Any, seed: int):
     """The model state the environment starts in after `reset(seed=seed)`."""
     obs, _ = env.reset(seed=seed)
     if model == "toy-text":
