@@ -94,7 +94,8 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         default_delta = system.spec.task.delta
     else:
         lay = load_layout(layout)
-        description = {"name": lay.name, "source": lay.source, "text": resolve_layout_path(layout).read_text()}
+        text = text if text is not None else resolve_layout_path(layout).read_text()
+        description = {"name": lay.name, "source": lay.source, "text": text}
         default_delta = lay.delta
     loop = dict(user.get("loop", {}))
     if seed is not None:
@@ -373,6 +374,9 @@ def certified_model(out: Path) -> tuple[Any, dict[str, float], str]:
         if statistical
         else "p_c: exact infima over entry states of each policy's success (tabular model)"
     )
+    passing = [a for r in state.history for a in r.get("certifications", []) if a["passed"]]
+    if passing and "end_to_end" in passing[0]:  # sampled entry sets: the run's guarantee is the end-to-end bound
+        basis += "; they hold for the sampled entry distributions only, not the infimum Theorem 1 needs"
     return build_hlm(spec), values, basis
 
 

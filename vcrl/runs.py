@@ -110,7 +110,7 @@ def load_run(path: str | Path) -> Run:
         raise RunDirError(f"{rundir.path}: load_run needs a tabular backend, this run's has no tabular model")
     state = loop_state(rundir)
     trained = rundir.load_policies(state, backend) if state is not None else {}
-    kind = POLICY_KINDS.get(str(config.get("trainer")), "sampling")
+    kind = backend.policy["kind"]  # the trainer's own word on what it certifies
     states = tuple(exact.mdp.states)
     policies = {
         c.name: Policy(

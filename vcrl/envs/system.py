@@ -38,10 +38,11 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from vcrl import yamlio
@@ -206,11 +207,18 @@ def _build_model(model: str, env: Any, data: Mapping, regions: Mapping[str, Any]
         from vcrl.envs.toytext import ModelError, toy_text_model
 
         try:
-            probe, _ = toy_text_model(env)
-            bad = _region(failure, regions[failure], probe.states, source) if failure else frozenset()
-            return toy_text_model(env, bad)[0]
+            mdp, terminal = toy_text_model(env)
         except ModelError as exc:
             raise SystemFileError(f"{source}: {exc}") from None
+        bad = sorted(_region(failure, regions[failure], mdp.states, source)) if failure else []
+        if not all(terminal[s] for s in bad):
+            name = type(env.unwrapped).__name__
+            raise SystemFileError(
+                f"{source}: failure states {[s for s in bad if not terminal[s]]} are not terminal states of {name}"
+            )
+        absorbing = np.zeros(mdp.n_states, dtype=bool)
+        absorbing[bad] = True
+        return replace(mdp, absorbing=absorbing)
     if failure is not None:
         raise SystemFileError(f"{source}: `failure` is for toy-text models; MiniGrid's lava is absorbing already")
     from vcrl.envs.minigrid_model import minigrid_model

@@ -22,12 +22,12 @@ class ModelError(ValueError):
     """The environment exposes no model vcrl can read; the message is one line."""
 
 
-def toy_text_model(env: Any, absorbing: set[int] | frozenset[int] = frozenset()) -> tuple[TabularMDP, np.ndarray]:
+def toy_text_model(env: Any) -> tuple[TabularMDP, np.ndarray]:
     """The tabular model of a toy-text env (`env.unwrapped.P`) and its terminal-state mask.
 
-    States are the env's integers 0..S-1, actions its integers 0..A-1;
-    `absorbing` (failure states) must be terminal.  Rows are padded with
-    zero-probability self-loops to one width K.
+    States are the env's integers 0..S-1, actions its integers 0..A-1; no
+    state is absorbing (the caller marks its failure states).  Rows are
+    padded with zero-probability self-loops to one width K.
     """
     inner = env.unwrapped
     P = getattr(inner, "P", None)
@@ -46,9 +46,5 @@ def toy_text_model(env: Any, absorbing: set[int] | frozenset[int] = frozenset())
     for end in np.flatnonzero(terminal):  # the episode is over: a self-loop, whatever P says after it
         nxt[end], prob[end] = end, 0.0
         prob[end, :, 0] = 1.0
-    bad = sorted(int(s) for s in absorbing if not 0 <= int(s) < n_s or not terminal[int(s)])
-    if bad:
-        raise ModelError(f"failure states {bad} are not terminal states of {type(inner).__name__}")
-    mask = np.zeros(n_s, dtype=bool)
-    mask[sorted(int(s) for s in absorbing)] = True
-    return TabularMDP(tuple(range(n_s)), tuple(map(str, range(n_a))), nxt, prob, mask), terminal
+    mdp = TabularMDP(tuple(range(n_s)), tuple(map(str, range(n_a))), nxt, prob, np.zeros(n_s, dtype=bool))
+    return mdp, terminal
