@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 import yaml
-from common import REPO, child_env, cpu_model, fmt, git_rev, run_child, table
+from common import REPO, child_env, cpu_model, fmt, git_rev, replay_route, run_child, table
 
 SYSTEM = REPO / "examples" / "fourrooms.yaml"
 SHORT = ["start_to_south", "south_to_goal"]
@@ -52,32 +52,20 @@ def replay(run: Path, path: list[str], n: int, seed: int) -> float:
     backend, _ = rebuild(rundir)
     policies = rundir.load_policies(loop_state(rundir), backend)
     index = backend.mdp.index
-    subs = {c["name"]: c for c in data["subsystems"]}
     env = SlipWrapper(gymnasium.make(data["env"]["id"]), **data["slip"])
     env.reset(seed=data["env"]["seed"])
     u = env.unwrapped
     start = (int(u.agent_pos[0]), int(u.agent_pos[1]), int(u.agent_dir))
     rng = np.random.default_rng(seed)
+
+    def act(name: str, obs) -> int:
+        s = (int(u.agent_pos[0]), int(u.agent_pos[1]), int(u.agent_dir))
+        return int(rng.choice(3, p=backend.table(name, policies[name])[index[s]]))
+
     wins = 0
     for _ in range(n):
         u.agent_pos, u.agent_dir, u.step_count = start[:2], start[2], 0  # reset(seed) would redraw the slip too
-        ok = True
-        for name in path:
-            table = backend.table(name, policies[name])
-            exit_cells = {tuple(c) for c in data["regions"][subs[name]["exit"]]["cells"]}
-            for _ in range(subs[name].get("horizon", data["horizon"])):
-                s = (int(u.agent_pos[0]), int(u.agent_pos[1]), int(u.agent_dir))
-                _, _, terminated, truncated, _ = env.step(int(rng.choice(3, p=table[index[s]])))
-                if (int(u.agent_pos[0]), int(u.agent_pos[1])) in exit_cells:
-                    break
-                if terminated or truncated:
-                    ok = False
-                    break
-            else:
-                ok = False
-            if not ok:
-                break
-        wins += ok
+        wins += replay_route(env, path, data, None, act)
     return wins / n
 
 

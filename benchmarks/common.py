@@ -79,3 +79,22 @@ def table(header: list[str], rows: list[list]) -> str:
     """A markdown table."""
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     return "\n".join(out + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows])
+
+
+def replay_route(env, path: list[str], system: dict, obs, act) -> bool:
+    """One episode of a route of MiniGrid subsystems in `env` (already reset, observation `obs`): each
+    subsystem acts (`act(name, obs) -> action`) until the agent enters its exit cells within its T_c;
+    MiniGrid's own termination elsewhere, or a spent horizon, fails.  `system` is the parsed system file."""
+    subs = {c["name"]: c for c in system["subsystems"]}
+    u = env.unwrapped
+    for name in path:
+        exit_cells = {tuple(c) for c in system["regions"][subs[name]["exit"]]["cells"]}
+        for _ in range(subs[name].get("horizon", system["horizon"])):
+            obs, _, terminated, truncated, _ = env.step(act(name, obs))
+            if (int(u.agent_pos[0]), int(u.agent_pos[1])) in exit_cells:
+                break
+            if terminated or truncated:
+                return False
+        else:
+            return False
+    return True

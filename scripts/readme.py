@@ -192,6 +192,23 @@ def block_fourrooms() -> str:
     )
 
 
+def block_dynamic() -> str:
+    """ICRL on MiniGrid Dynamic Obstacles (a statistical system) over ICRL seeds, from dynamic-obstacles.md."""
+    per_seed, summary = md_tables(RESULTS / "dynamic-obstacles.md")[:2]
+    ok = quantity(summary, "satisfied")
+    steps_med, steps_max = quantity(summary, "training steps: median / max").split(" / ")
+    wall_med = quantity(summary, "wall time s (whole process): median / max").split(" / ")[0]
+    held = quantity(summary, "replayed success ≥ guaranteed (satisfied seeds)")
+    certs = ", ".join(r["guaranteed (end to end)"].split(" (")[0] for r in per_seed if r["status"] == "satisfied")
+    return (
+        f"Over ICRL seeds {per_seed[0]['seed']}-{per_seed[-1]['seed']} with `sb3:PPO` "
+        f"(`benchmarks/results/dynamic-obstacles.md`): {ok.replace(' ', '')} satisfied, end-to-end certificates "
+        f"{certs or '-'} at confidence 0.95 against the required 0.75, median {steps_med} training steps "
+        f"(max {steps_max}), median {wall_med} s for the whole process; a replay of the final policies written "
+        f"directly on MiniGrid met the certified value on {held.replace(' ', '')} seeds.\n"
+    )
+
+
 def block_sb3() -> str:
     """SB3's PPO beside vcrl's JAX PPO on the labyrinth, from sb3-icrl.md."""
     per_run, medians = md_tables(RESULTS / "sb3-icrl.md")[:2]
@@ -307,6 +324,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "estimators": block_estimators,
     "certificate": block_certificate,
     "fourrooms": block_fourrooms,
+    "dynamic": block_dynamic,
     "sb3": block_sb3,
     "commands": block_commands,
 }

@@ -48,3 +48,23 @@ def subsystem_infimum(layout: Layout, table: np.ndarray, name: str) -> float:
 def task_success(layout: Layout, table: np.ndarray) -> float:
     """P(reach the target within the task horizon from the initial state)."""
     return reach_probabilities(layout, table, layout.target, layout.task_horizon)[tuple(layout.initial_state)]
+
+
+def toy_text_reach(env, start: int, goal: int, horizon: int, policy: str = "max") -> float:
+    """P(reach `goal` within `horizon` steps from `start`) by backward induction on a toy-text env's
+    `env.unwrapped.P`, under the best policy (`policy="max"`: sigma*) or the uniform one (`"uniform"`); a
+    terminated transition ends the episode (the goal: success; a hole: failure)."""
+    P = env.unwrapped.P
+    n = env.observation_space.n
+    v = np.zeros(n)
+    v[goal] = 1.0
+    for _ in range(horizon):
+        new = np.zeros(n)
+        for s in range(n):
+            if s == goal:
+                new[s] = 1.0
+                continue
+            q = [sum(p * (1.0 if t == goal else 0.0 if done else v[t]) for p, t, _, done in P[s][a]) for a in P[s]]
+            new[s] = max(q) if policy == "max" else float(np.mean(q))
+        v = new
+    return float(v[start])

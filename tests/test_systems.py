@@ -13,6 +13,7 @@ import json
 import gymnasium
 import numpy as np
 import pytest
+from reach_oracle import toy_text_reach
 from test_icrl_common import REPO, main_inprocess, write_yaml
 
 FROZENLAKE = REPO / "examples" / "frozenlake.yaml"
@@ -20,27 +21,8 @@ FROZENLAKE_200 = REPO / "examples" / "frozenlake-200.yaml"
 
 
 def independent_sigma_star(env, start: int, goal: int, horizon: int) -> float:
-    """max over policies of P(reach goal within `horizon` steps) by backward induction on env.unwrapped.P,
-    treating every terminated transition as the end of the episode (a hole: failure; the goal: success)."""
-    P = env.unwrapped.P
-    n = env.observation_space.n
-    v = np.zeros(n)
-    v[goal] = 1.0
-    for _ in range(horizon):
-        new = np.zeros(n)
-        for s in range(n):
-            if s == goal:
-                new[s] = 1.0
-                continue
-            best = 0.0
-            for a in P[s]:
-                q = 0.0
-                for p, t, _, done in P[s][a]:
-                    q += p * (1.0 if t == goal else 0.0 if done else v[t])
-                best = max(best, q)
-            new[s] = best
-        v = new
-    return float(v[start])
+    """max over policies of P(reach goal within `horizon` steps), by backward induction on env.unwrapped.P."""
+    return toy_text_reach(env, start, goal, horizon, "max")
 
 
 def frozenlake():
@@ -72,12 +54,15 @@ def test_frozenlake_within_200_steps_is_infeasible_by_sigma_star(tmp_path):
     )
 
 
-def test_frozenlake_with_ppo_is_satisfied_and_verified(tmp_path):
-    """JAX PPO on the model's JAX env; the certificate is checked by Monte Carlo in the real Gymnasium env."""
+def test_frozenlake_within_500_steps_is_satisfied_and_verified(tmp_path):
+    """sigma* = 0.9989 within 500 steps admits 1 - delta = 0.95: the value-iteration oracle's run is satisfied,
+    and its certificate is checked by Monte Carlo in the real Gymnasium env.  (JAX PPO's run was satisfied
+    after 250,880 steps on an AMD EPYC and capped at exact 0.894 after 501,760 on a 2.0 GHz Intel Xeon:
+    XLA's float32 training path differs between CPU models, so a test of PPO's verdict would test the CPU.)"""
     import vcrl
 
     out = tmp_path / "run"
-    rc, text, err = main_inprocess("run", FROZENLAKE, "--out", out, "--json", "--no-report")
+    rc, text, err = main_inprocess("run", FROZENLAKE, "--out", out, "--json", "--no-report", "--trainer", "optimal")
     assert rc == 0, err
     summary = json.loads(text)
     assert summary["status"] == "satisfied"

@@ -340,6 +340,14 @@ def cmd_env_show(args) -> int:
 
     if args.png is not None and not args.png.strip():
         raise UsageError("--png needs a file name")
+    from vcrl.envs.system import is_system_text
+
+    try:
+        is_system = Path(args.layout).is_file() and is_system_text(Path(args.layout).read_text())
+    except (OSError, UnicodeDecodeError):
+        is_system = False  # load_layout reports unreadable files
+    if is_system:
+        raise UsageError(f"{args.layout} is a system file: env show draws labyrinth layouts (a system has no map)")
     layout = load_layout(args.layout)
     if args.png:  # written before anything is printed: a failure leaves one line on stderr and nothing else
         path = Path(args.png)
@@ -395,7 +403,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_trainer,
         metavar="TRAINER",
         help="ppo (default), optimal (the value-iteration oracle) or sb3:ALGO, a Stable-Baselines3 algorithm "
-        "with discrete actions (sb3:PPO, sb3:A2C, sb3:DQN; settings in the config's sb3 section; extra vcrl[sb3])",
+        "(sb3:PPO, sb3:A2C, sb3:DQN; discrete actions on layouts, any SB3 action space on a system without a "
+        "model, whose default is sb3:PPO; settings in the config's sb3 section; extra vcrl[sb3])",
     )
     run.add_argument(
         "--observation",

@@ -88,10 +88,14 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         text = resolve_layout_path(layout).read_text() if Path(layout).is_file() else None
     except (OSError, UnicodeDecodeError):
         text = None
+    system = None
     if text is not None and is_system_text(text):  # a third-party environment described by a system file
         system = load_system(layout)
         description = {"name": system.name, "source": system.source, "text": text, "kind": "system"}
         default_delta = system.spec.task.delta
+        if not system.exact:  # no model: SB3 in the real environment, certified from rollouts
+            user = {**user, "loop": {"estimator": "rollouts", **(user.get("loop") or {})}}
+            trainer = trainer or user.get("trainer") or "sb3:PPO"
     else:
         lay = load_layout(layout)
         text = text if text is not None else resolve_layout_path(layout).read_text()
@@ -116,6 +120,16 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
     trainer = trainer or user.get("trainer", "ppo")
     from vcrl.backends.trainers import resolve_sb3, sb3_algorithm
 
+    statistical = system is not None and not system.exact
+    if system is not None and not system.exact:
+        if sb3_algorithm(trainer) is None:
+            raise ConfigError(
+                f"{system.source} has no model: its subsystems train in the real environment with sb3:ALGORITHM "
+                f"(e.g. sb3:PPO), not {trainer}"
+            )
+        if icrl.estimator != "rollouts":
+            raise ConfigError(f"{system.source} has no model: estimator must be rollouts (exact needs a model)")
+
     if trainer not in ("ppo", "optimal") and sb3_algorithm(trainer) is None:
         raise ConfigError(f"unknown trainer '{trainer}': choose ppo, optimal or sb3:ALGORITHM (e.g. sb3:PPO)")
     from vcrl.backends import OBSERVATIONS
@@ -126,7 +140,10 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     if description.get("kind") == "system" and env["observation"] != "index":
-        raise ConfigError("a system's policies observe the model's state index: env observation must be index")
+        raise ConfigError(
+            "a system's policies observe the model's state index, or (without a model) the system file's "
+            "observation: env observation must be index"
+        )
     if env["observation"] not in OBSERVATIONS:
         raise ConfigError(f"unknown observation {env['observation']!r}: choose one of {', '.join(OBSERVATIONS)}")
     if env["observation"] == "pixels":
@@ -146,10 +163,20 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         raise ConfigError("ppo network 'cnn' needs image observations (env observation: pixels)")
     sb3 = None  # an sb3:ALGORITHM trainer's hyperparameters, every one written out
     if sb3_algorithm(trainer) is not None:
-        if description.get("kind") == "system":
-            raise ConfigError(f"trainer {trainer} runs on layouts (MiniGrid); a system trains with ppo or optimal")
+        if description.get("kind") == "system" and not statistical:
+            raise ConfigError(
+                f"trainer {trainer} runs on layouts and on systems without a model; a system with a model "
+                "trains with ppo or optimal"
+            )
         try:
-            sb3 = resolve_sb3(lay, trainer, user.get("sb3"), env["observation"])
+            if statistical:
+                from vcrl.backends.gymenv import GymBackend
+
+                backend = GymBackend(system, str(sb3_algorithm(trainer)), user.get("sb3"))
+                backend.check()
+                sb3 = backend.config()["sb3"]
+            else:
+                sb3 = resolve_sb3(lay, trainer, user.get("sb3"), env["observation"])
         except (ImportError, TypeError, ValueError) as exc:
             raise ConfigError(" ".join(str(exc).split())) from None
     elif user.get("sb3") is not None:
@@ -194,6 +221,15 @@ def build(config: dict):
         system = system_from_text(config["layout"]["text"], config["layout"]["source"])
         if (config.get("env") or {}).get("observation", "index") != "index":
             raise ConfigError("a system's policies observe the model's state index: env observation must be index")
+        if not system.exact:
+            from vcrl.backends.gymenv import GymBackend
+            from vcrl.backends.trainers import sb3_algorithm
+
+            algorithm = sb3_algorithm(config["trainer"])
+            if algorithm is None:
+                raise ConfigError(f"{system.source} has no model: it trains with sb3:ALGORITHM")
+            return GymBackend(system, algorithm, config.get("sb3")), ICRLConfig(**config["loop"])
+        assert system.mdp is not None
         return tabular_backend(system.mdp, system.spec, config["trainer"], ppo), ICRLConfig(**config["loop"])
     lay = layout_from_dict(yamlio.load(config["layout"]["text"]), source=config["layout"]["source"])
     backend = LabyrinthBackend(lay, trainer=config["trainer"], ppo=ppo, sb3=config.get("sb3"), **config.get("env", {}))

@@ -46,13 +46,14 @@ import numpy as np
 import yaml
 
 from vcrl import yamlio
+from vcrl.envs.subsystem_env import RegionTask
 from vcrl.fields import check_keys
 from vcrl.mdp import TabularMDP
 from vcrl.spec import Spec, SpecError, Subsystem, Task, as_state, validate
 
 MODELS = ("toy-text", "minigrid")
 _TOP = {"name", "description", "env", "model", "slip", "delta", "horizon", "initial", "target", "failure"}
-_TOP |= {"regions", "subsystems", "observation"}
+_TOP |= {"regions", "subsystems", "observation", "state", "set_state"}
 _ENV = {"id", "factory", "kwargs", "seed"}
 _REGION_KINDS = ("states", "cells", "predicate")
 _SUBSYSTEM = {"name", "entry", "exit", "horizon"}
@@ -69,11 +70,18 @@ class System:
     name: str
     source: str
     env: Mapping[str, Any]
-    model: str
-    mdp: TabularMDP = field(repr=False)
+    model: str | None  # None: a statistical system (no model; `task` describes it)
+    mdp: TabularMDP | None = field(repr=False)
     spec: Spec = field(repr=False)
-    regions: Mapping[str, frozenset] = field(repr=False)
+    regions: Mapping[str, Any] = field(repr=False)  # frozensets of model states, or vcrl.envs.regions regions
     slip: Mapping[str, Any] | None = None
+    task: RegionTask | None = field(default=None, repr=False)
+    observation: tuple = ()  # the policy's observation wrappers: ((callable, kwargs), ...)
+
+    @property
+    def exact(self) -> bool:
+        """Whether the system has a tabular model (exact verification)."""
+        return self.model is not None
 
 
 def is_system_text(text: str) -> bool:
@@ -235,11 +243,20 @@ def system_from_dict(data: Mapping, source: str, delta: float | None = None) -> 
     name = str(data.get("name") or Path(source).stem)
     env_spec = dict(_keys(data.get("env"), _ENV, "env keys", source))
     model = data.get("model")
+    if model is None:
+        from vcrl.envs.statistical import statistical_system
+
+        return statistical_system(data, source, name, env_spec, delta)
     if model not in MODELS:
         raise SystemFileError(
             f"{source}: model must be one of {', '.join(MODELS)} (exact verification needs the environment's model), "
-            f"got {model!r}"
+            f"or left out for a statistical system; got {model!r}"
         )
+    for key in ("state", "set_state", "observation"):
+        if key in data:
+            raise SystemFileError(
+                f"{source}: `{key}` is for statistical systems (no model); a model's policies observe the state index"
+            )
     regions_raw = data.get("regions") or {}
     if not isinstance(regions_raw, Mapping):
         raise SystemFileError(f"{source}: regions must be a mapping of names to regions")
