@@ -48,32 +48,37 @@ def discs(draw):
 @given(a=st.one_of(boxes(), discs()), b=st.one_of(boxes(), discs()), seed=st.integers(0, 2**16))
 def test_overlaps_agrees_with_sampled_membership(a, b, seed):
     """Disjoint by geometry: no sampled point of either region lies in the other.  Overlapping: a witness
-    point (found by a dense search of the region) lies in both."""
+    point built here from the two shapes lies in both (distances checked directly, to 1e-9)."""
     rng = np.random.default_rng(seed)
     pts_a = [a.sample(rng) for _ in range(300)]
     assert all(a.contains(p) for p in pts_a)  # samples lie in their region
-    hit = any(b.contains(p) for p in pts_a)
     if not rg.overlaps(a, b):
-        assert not hit
-    elif not hit:  # overlapping, but 300 samples missed: the overlap is thin; find a point on a fine grid
-        lo = np.maximum(_bounds(a)[0], _bounds(b)[0])
-        hi = np.minimum(_bounds(a)[1], _bounds(b)[1])
-        grid = np.stack(np.meshgrid(*(np.linspace(lo[i], hi[i], 301) for i in range(2))), -1).reshape(-1, 2)
-        assert any(a.contains(p) and b.contains(p) for p in grid) or _touching(a, b)
+        assert not any(b.contains(p) for p in pts_a)
+    else:
+        w = _witness(a, b)
+        assert _distance(a, w) <= 1e-9 and _distance(b, w) <= 1e-9, (a, b, w)
     assert rg.overlaps(a, b) == rg.overlaps(b, a)
 
 
-def _bounds(r):
+def _distance(r, p) -> float:
+    """How far p lies outside region r (0 inside)."""
+    p = np.asarray(p, float)
     if isinstance(r, rg.BoxRegion):
-        return np.array(r.low), np.array(r.high)
-    return np.array(r.center) - r.radius, np.array(r.center) + r.radius
+        return float(np.linalg.norm(p - np.clip(p, r.low, r.high)))
+    return max(0.0, float(np.linalg.norm(p - np.asarray(r.center))) - r.radius)
 
 
-def _touching(a, b) -> bool:
-    """Closed regions that meet in a set of measure zero (a grid can miss it)."""
+def _witness(a, b) -> np.ndarray:
+    """A point in both regions when they meet: boxes, the corner max(lows); a disc and a box, the box's point
+    nearest the centre; two discs, the point at distance r_a from a's centre towards b's."""
+    if isinstance(a, rg.BoxRegion) and isinstance(b, rg.BoxRegion):
+        return np.maximum(a.low, b.low)
     if isinstance(a, rg.DiscRegion) and isinstance(b, rg.DiscRegion):
-        return abs(np.linalg.norm(np.subtract(a.center, b.center)) - a.radius - b.radius) < 1e-2
-    return True  # box corners and edges: accepted
+        ca, cb = np.asarray(a.center), np.asarray(b.center)
+        d = np.linalg.norm(cb - ca)
+        return ca if d == 0 else ca + (cb - ca) * min(1.0, a.radius / d)
+    box, disc = (a, b) if isinstance(a, rg.BoxRegion) else (b, a)
+    return np.clip(disc.center, box.low, box.high)
 
 
 def test_disc_sampling_is_uniform():

@@ -36,6 +36,7 @@ from vcrl.hlm.planning import MetaPolicy
 from vcrl.icrl.backend import CompositeRollouts
 from vcrl.learn import OnUpdate
 from vcrl.verify.estimate import Estimate, estimate_from_counts, split_rollouts
+from vcrl.verify.sampling import sample_categorical
 
 SB3_PREFIX = "sb3:"
 POOL = 16  # environment copies run in lockstep by estimate and composite_rollouts
@@ -89,13 +90,11 @@ class GymBackend:
         from gymnasium import spaces
 
         if state is None:
-            sub = np.random.default_rng(int(rng.integers(2**63)))
-            action_space.seed(int(sub.integers(2**31)))
+            action_space.seed(int(rng.integers(2**31)))
             return [action_space.sample() for _ in observations]
         if isinstance(action_space, spaces.Discrete):
             probs = self.adapter.action_probs(state, np.stack([np.asarray(o) for o in observations]))
-            u = rng.random(len(probs))[:, None]
-            idx = np.minimum((u >= np.cumsum(probs, axis=1)).sum(axis=1), probs.shape[1] - 1)
+            idx = sample_categorical(rng, np.cumsum(probs, axis=1))
             return [int(action_space.start + i) for i in idx]
         import torch
 
@@ -207,8 +206,10 @@ class GymBackend:
             if not row or decisions[ep] > MAX_DECISIONS:
                 return False
             ks = sorted(row)
-            cdf = np.cumsum([row[k] for k in ks])
-            k = ks[min(int(np.searchsorted(cdf, rng.random() * cdf[-1], side="right")), len(ks) - 1)]
+            cdf, u = np.cumsum([row[k] for k in ks]), rng.random()
+            if u >= cdf[-1]:  # a row summing to less than 1 stops with the rest: a failure (vcrl.verify.montecarlo)
+                return False
+            k = ks[int((u >= cdf).sum())]
             inner.subsystem = hlm.names[k]
             return envs[id(inner)].reset(options={"vcrl_continue": True})
 

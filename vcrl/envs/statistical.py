@@ -78,6 +78,12 @@ def _err(source: str, msg: str):
 def _region(name: str, raw: Any, source: str) -> tuple[rg.Region, EntryReset | None]:
     from vcrl.envs.system import _keys, import_path
 
+    if isinstance(raw, Mapping) and "states" in raw:
+        raise _err(
+            source,
+            f"region '{name}': `states` lists model states, but the file has no `model` (a statistical system, "
+            "whose regions are cells, box, disc or predicate); add model: toy-text or minigrid for exact verification",
+        )
     raw = _keys(raw, _REGION_KEYS, f"region '{name}'", source)
     kinds = [k for k in _KINDS if k in raw]
     if len(kinds) != 1:

@@ -148,7 +148,12 @@ def write_report(run_dir: str | Path) -> Path:
         [
             ["status", f"{status} ({summary.get('reason')})" if summary.get("status") else status],
             ["route", " → ".join(summary.get("path", [])) or "-"],
-            ["guaranteed success (Theorem 1)", _fmt(summary.get("guaranteed_success"))],
+            [
+                "guaranteed success (end to end)"
+                if "end to end" in str(summary.get("guarantee", ""))
+                else "guaranteed success (Theorem 1)",
+                _fmt(summary.get("guaranteed_success")),
+            ],
             ["what is guaranteed", summary.get("guarantee", "-")],
             ["predicted success (point estimates)", _fmt(summary.get("predicted_success"))],
             ["exact composite success", _fmt(summary.get("exact_success"))],
