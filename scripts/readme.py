@@ -221,7 +221,18 @@ def block_sb3() -> str:
         f"On the labyrinth with the paper's settings (`benchmarks/results/sb3-icrl.md`, side by side in one run) "
         f"SB3's PPO trained {ratio:.1f}x slower than vcrl's JAX PPO ({sb3['train steps/s']} against "
         f"{jax['train steps/s']} steps/s, medians) and ended satisfied on {sb3['satisfied']} of {sb3['runs']} seeds "
-        f"({', '.join(ok)})" + (f"; not on seed {', '.join(bad)}" if bad else "") + ".\n"
+        f"({', '.join(ok)})" + (f"; not on seed {', '.join(bad)}" if bad else "") + ". " + _sb3_intel()
+    )
+
+
+def _sb3_intel() -> str:
+    """The seed-2 rerun on another CPU model, from sb3-icrl-intel-seed2.md."""
+    rows = {r["trainer"]: r for r in md_tables(RESULTS / "sb3-icrl-intel-seed2.md")[0]}
+    sb3 = rows["sb3:PPO"]
+    return (
+        f"Rerun on an Intel Xeon (`benchmarks/results/sb3-icrl-intel-seed2.md`), seed {sb3['seed']} ended "
+        f"{sb3['status']} after {sb3['training steps']} steps (exact {sb3['exact final success']}): the outcome of "
+        "one seed depends on the CPU model's float path.\n"
     )
 
 
