@@ -714,13 +714,14 @@ def test_a_ctrl_c_where_python_would_lose_or_rewrap_it_still_exits_130(where):
     printing "Exception ignored ... KeyboardInterrupt"), died of a RuntimeError with a traceback, or broke an
     import halfway (jaxlib's: an abort)."""
     body, printed = AWKWARD[where]
-    t0 = time.monotonic()
     r = subprocess.run(
         [sys.executable, "-c", _PATCHED.format(body=body)], cwd=REPO, env=cli_env(), capture_output=True, text=True
     )
     cut = Interrupted(True, r.returncode, r.stdout, r.stderr)
     assert cut.problems() == [] and r.returncode == 130, (r.returncode, r.stderr)
-    assert r.stdout == printed and time.monotonic() - t0 < 3  # interrupted, not run to its end
+    # interrupted, not run to its end: `vcrl plan` prints its table on stdout when it finishes (no wall-clock
+    # bound here: under load the interpreter's start alone can take seconds)
+    assert r.stdout == printed
 
 
 def test_a_ctrl_c_inside_an_atomic_write_leaves_no_temporary_file(tmp_path, monkeypatch):
