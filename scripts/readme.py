@@ -226,13 +226,12 @@ def block_sb3() -> str:
 
 
 def _sb3_intel() -> str:
-    """The seed-2 rerun on another CPU model, from sb3-icrl-intel-seed2.md."""
-    rows = {r["trainer"]: r for r in md_tables(RESULTS / "sb3-icrl-intel-seed2.md")[0]}
-    sb3 = rows["sb3:PPO"]
+    """The rerun on another CPU model, from sb3-icrl-intel.md."""
+    runs = [r for r in md_tables(RESULTS / "sb3-icrl-intel.md")[0] if r["trainer"] == "sb3:PPO"]
+    done = ", ".join(f"seed {r['seed']} {r['status']} ({r['training steps']} steps)" for r in runs)
     return (
-        f"Rerun on an Intel Xeon (`benchmarks/results/sb3-icrl-intel-seed2.md`), seed {sb3['seed']} ended "
-        f"{sb3['status']} after {sb3['training steps']} steps (exact {sb3['exact final success']}): the outcome of "
-        "one seed depends on the CPU model's float path.\n"
+        f"Rerun on an Intel Xeon (`benchmarks/results/sb3-icrl-intel.md`): {done}; one seed's outcome depends on "
+        "the CPU model's float path.\n"
     )
 
 
