@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from vcrl.envs.statistical import policy_env
 from vcrl.hlm.model import HLM
 from vcrl.hlm.planning import MetaPolicy
 from vcrl.icrl.backend import CompositeRollouts
@@ -50,11 +51,9 @@ class GymBackend:
     policy_suffix = ".json"
 
     def __init__(self, system, algorithm: str, settings: Mapping | None = None):
-        from vcrl.envs.statistical import policy_env
         from vcrl.learn.sb3 import SB3Trainer, resolve_settings
 
         self.system, self.spec = system, system.spec
-        self._policy_env = policy_env
         try:
             self.settings = resolve_settings(algorithm, settings)
         except ImportError as exc:  # without the vcrl[sb3] extra: one line
@@ -82,7 +81,7 @@ class GymBackend:
 
     def _envs(self, n: int) -> list[tuple[Any, Any]]:
         while len(self._pool) < n:
-            self._pool.append(self._policy_env(self.system))
+            self._pool.append(policy_env(self.system))
         return self._pool[:n]
 
     def _act(self, state, observations: list, action_space, rng: np.random.Generator) -> list:
