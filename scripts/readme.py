@@ -209,6 +209,38 @@ def block_dynamic() -> str:
     )
 
 
+def block_transfer() -> str:
+    """Task transfer over the example sequence and seeds, from transfer.md."""
+    per_lab, overall = md_tables(RESULTS / "transfer.md")[1:3]
+    rows = "\n".join(
+        f"| {r['labyrinth']} | {r['satisfied'].replace(' ', '')} | {r['trained (median)']} | {r['reused (median)']} | "
+        f"{r['training steps: median / max']} | {r['guaranteed: min']} |"
+        for r in per_lab
+    )
+    seeds = quantity(overall, "seeds")
+    total = quantity(overall, "training steps of the sequence: median / max")
+    wall = quantity(overall, "wall time s (whole process): median / max").split(" / ")[0]
+    cpu = re.search(r", on (.+?) \(\d+ cores", (RESULTS / "transfer.md").read_text())
+    return (
+        f"Over seeds {seeds} (`benchmarks/results/transfer.md`; median {total.split(' / ')[0]} training steps for "
+        f"the whole sequence, max {total.split(' / ')[1]}, median {wall} s per sequence on "
+        f"{cpu.group(1) if cpu else 'the benchmark machine'}, 2 cores):\n\n"
+        "| labyrinth | satisfied | trained | reused | training steps: median / max | guaranteed: min |\n"
+        "|---|---:|---:|---:|---:|---:|\n" + rows + "\n"
+    )
+
+
+def block_transfer_coverage() -> str:
+    """The coverage table of statistical transfer, from transfer-coverage.md."""
+    rows = md_tables(RESULTS / "transfer-coverage.md")[0]
+    lines = [
+        "| second labyrinth | 1 - delta | satisfied | rate [95% CI] |",
+        "|---|---:|---:|---|",
+    ]
+    lines += [f"| {r['second labyrinth']} | {r['1 - delta']} | {r['satisfied']} | {r['rate [95% CI]']} |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
 def block_sb3() -> str:
     """SB3's PPO beside vcrl's JAX PPO on the labyrinth, from sb3-icrl.md."""
     per_run, medians = md_tables(RESULTS / "sb3-icrl.md")[:2]
@@ -274,6 +306,16 @@ EXAMPLES: dict[tuple[str, str], str] = {
     ("env export-mdp", "--prism"): "vcrl env export-mdp labyrinth --prism mdp.prism",
     ("env show", "layout"): "vcrl env show examples/two-rooms.yaml",
     ("env show", "--png"): "vcrl env show labyrinth --png map.png",
+    ("transfer", "sequence"): "vcrl transfer examples/transfer/sequence.yaml",
+    ("transfer", "--out"): "vcrl transfer examples/transfer/sequence.yaml --out runs/tr",
+    ("transfer", "--seed"): "vcrl transfer examples/transfer/sequence.yaml --seed 3",
+    ("transfer", "--json"): "vcrl transfer examples/transfer/sequence.yaml --json",
+    ("transfer", "--no-report"): "vcrl transfer examples/transfer/sequence.yaml --no-report",
+    ("library list", "dir"): "vcrl library list runs/tr/library",
+    ("library list", "--json"): "vcrl library list runs/tr/library --json",
+    ("library check", "dir"): "vcrl library check runs/tr/library examples/transfer/labyrinth-4.yaml",
+    ("library check", "layout"): "vcrl library check runs/tr/library examples/transfer/labyrinth-4.yaml",
+    ("library check", "--json"): "vcrl library check runs/tr/library examples/transfer/labyrinth-4.yaml --json",
 }
 
 
@@ -335,6 +377,8 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "certificate": block_certificate,
     "fourrooms": block_fourrooms,
     "dynamic": block_dynamic,
+    "transfer": block_transfer,
+    "transfer-coverage": block_transfer_coverage,
     "sb3": block_sb3,
     "commands": block_commands,
 }

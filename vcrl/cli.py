@@ -365,6 +365,137 @@ def cmd_env_show(args) -> int:
 # ---------------------------------------------------------------- entry point
 
 
+def _transfer_table(record: dict):
+    from rich.table import Table
+
+    table = Table(title=f"task transfer: {record['sequence']} (seed {record['seed']})")
+    cols = ("labyrinth", "status", "trained", "reused", "training steps", "before any step", "guaranteed", "exact")
+    for col in (*cols, "empirical"):
+        table.add_column(col, justify="left" if col in ("labyrinth", "status") else "right")
+    fmt = lambda x: "-" if x is None else f"{x:.4f}"
+    for r in record["labyrinths"]:
+        emp = r.get("empirical_success") or {}
+        table.add_row(
+            r["labyrinth"],
+            r.get("status") or "running",
+            str(len(r.get("trained", []))),
+            str(len(r.get("reused", []))),
+            f"{r.get('training_steps', 0):,}",
+            fmt(r["planned_before_steps"]["value"]),
+            fmt(r.get("guaranteed_success")),
+            fmt(r.get("exact_success")),
+            fmt(emp.get("mean")),
+        )
+    return table
+
+
+def cmd_transfer(args) -> int:
+    from vcrl.progress import progress
+    from vcrl.transfer import load_sequence, run_transfer
+
+    sequence = load_sequence(args.sequence)
+    out = Path(args.out) if args.out else Path("runs") / f"transfer-{sequence.name}-seed{args.seed}"
+    console = _console(stderr=True)
+
+    def note(event: dict) -> None:
+        kind = event["event"]
+        if kind == "transfer_refused":
+            console.print(f"{event['labyrinth']}: not reused: {event['reason']}")
+        elif kind == "transfer_start":
+            row = event["row"]
+            reused = ", ".join(row["reused_available"]) or "none"
+            console.print(
+                f"{event['labyrinth']}: reused from the library: {reused}; before any step the HLM guarantees "
+                f"{row['planned_before_steps']['value']:.4f} on {' -> '.join(row['planned_before_steps']['route']) or '(no route)'}"
+            )
+        elif kind == "transfer_skip":
+            console.print(f"{event['labyrinth']}: done already ({event['row']['status']})")
+
+    with progress(console) as on_event:
+
+        def both(event: dict) -> None:
+            note(event)
+            if not event["event"].startswith("transfer"):
+                on_event(event)
+
+        record = run_transfer(sequence, out, args.seed, both)
+    if not args.no_report:
+        from vcrl.report.transfer import plot_transfer
+
+        plot_transfer(out)
+    if args.json:
+        print_json(record)
+    else:
+        c = _console()
+        c.print(_transfer_table(record))
+        c.print(f"artifacts: {out}/ (transfer.json, library/, one run directory per labyrinth, transfer.png)")
+    return 0
+
+
+def cmd_library(args) -> int:
+    from rich.table import Table
+
+    from vcrl.transfer import Library
+
+    library = Library.open(args.dir)
+    if args.library_command == "list":
+        if args.json:
+            print_json(
+                {k: {f: v for f, v in e.to_dict().items() if f != "local_model"} for k, e in library.entries.items()}
+            )
+            return 0
+        table = Table(title=f"subsystem library {library.path} ({len(library.entries)} entries)")
+        for col in ("subsystem", "bound", "capability", "estimate", "steps", "trained in", "fingerprint"):
+            table.add_column(col, justify="left" if col in ("subsystem", "trained in", "fingerprint") else "right")
+        for k, e in sorted(library.entries.items()):
+            table.add_row(
+                k,
+                f"{e.bound:.4f}",
+                f"{e.capability:.4f}",
+                f"{e.estimate:.4f}",
+                f"{e.steps:,}",
+                e.trained_in,
+                e.fingerprint[:12],
+            )
+        _console().print(table)
+        return 0
+    from vcrl.envs.layout import load_layout
+    from vcrl.envs.rooms import fingerprint_difference, local_model
+
+    layout = load_layout(args.layout)
+    rows = {}
+    for c in layout.subsystems:
+        ref = layout.room(c.name)
+        if ref is None:
+            rows[c.name] = {"reusable": False, "reason": "names no room"}
+            continue
+        found = library.get(ref.key)
+        if found is None:
+            rows[c.name] = {"reusable": False, "reason": f"{ref.key} is not in the library"}
+            continue
+        e, m = found, local_model(layout, c.name)
+        if m.fingerprint == e.fingerprint:
+            rows[c.name] = {"reusable": True, "bound": e.bound, "trained_in": e.trained_in, "basis": e.basis}
+        else:
+            why = fingerprint_difference(m.describe(), e.local_model)
+            rows[c.name] = {
+                "reusable": False,
+                "reason": f"the room's local dynamics differ from {e.trained_in}'s: {why}",
+            }
+    if args.json:
+        print_json(rows)
+        return 0
+    c = _console()
+    for name, r in rows.items():
+        c.print(
+            f"{name}: reusable, local bound {r['bound']:.4f} ({r['basis']}, trained in {r['trained_in']}; "
+            "vcrl transfer also requires the same trainer settings)"
+            if r["reusable"]
+            else f"{name}: not reusable: {r['reason']}"
+        )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="vcrl", description="Verifiable compositional reinforcement learning.")
     parser.add_argument("--version", action="version", version=f"vcrl {__version__}")
@@ -408,8 +539,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--observation",
-        choices=["index", "xyd", "pixels"],
-        help="network input (pixels: egocentric images, Nature CNN)",
+        choices=["index", "xyd", "pixels", "local"],
+        help="network input (pixels: egocentric images, Nature CNN; local: a rooms labyrinth's room-local state, "
+        "each subsystem trained in its room alone, as task transfer needs)",
     )
     run.add_argument(
         "--tile-size",
@@ -463,6 +595,34 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("layout", help="labyrinth, or a layout file")
     show.add_argument("--png", metavar="FILE", help="also write the map as a PNG picture")
     show.set_defaults(func=cmd_env_show)
+
+    tr = sub.add_parser(
+        "transfer", help="solve rooms labyrinths in order, reusing trained subsystems where their rooms' dynamics agree"
+    )
+    tr.add_argument("sequence", help="a sequence file (e.g. examples/transfer/sequence.yaml)")
+    tr.add_argument(
+        "--out", metavar="DIR", help="transfer directory (default runs/transfer-<name>-seed<N>); resumed if it exists"
+    )
+    tr.add_argument(
+        "--seed", type=_integer(0), default=0, metavar="N", help="random seed of every labyrinth's run (default 0)"
+    )
+    tr.add_argument("--json", action="store_true", help="print transfer.json on stdout")
+    tr.add_argument("--no-report", action="store_true", help="do not write transfer.png")
+    tr.set_defaults(func=cmd_transfer)
+
+    lib = sub.add_parser("library", help="a subsystem library (the library/ of a transfer directory)")
+    lib_sub = lib.add_subparsers(dest="library_command", required=True, parser_class=_Parser)
+    ls = lib_sub.add_parser("list", help="every entry: bound, capability, estimate, steps, where it was trained")
+    ls.add_argument("dir", help="a library directory")
+    ls.add_argument("--json", action="store_true", help="print the entries as JSON on stdout")
+    ls.set_defaults(func=cmd_library)
+    chk = lib_sub.add_parser(
+        "check", help="which subsystems of a labyrinth the library can supply by their rooms' fingerprints, and why not"
+    )
+    chk.add_argument("dir", help="a library directory")
+    chk.add_argument("layout", help="a rooms labyrinth file (or a layout file whose subsystems name rooms)")
+    chk.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    chk.set_defaults(func=cmd_library)
     return parser
 
 
@@ -475,8 +635,9 @@ def _error_types() -> tuple[type[BaseException], ...]:
         from vcrl.experiment import ConfigError
         from vcrl.learn.io import PolicyFileError
         from vcrl.rundir import RunDirError
+        from vcrl.transfer import LibraryError, TransferError
 
-        errors += (ConfigError, RunDirError, PolicyFileError)
+        errors += (ConfigError, RunDirError, PolicyFileError, LibraryError, TransferError)
     except ImportError:  # the learning extras are missing: plan still works
         pass
     return errors

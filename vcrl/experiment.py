@@ -99,6 +99,10 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
     else:
         lay = load_layout(layout)
         text = text if text is not None else resolve_layout_path(layout).read_text()
+        if lay.rooms and "place" in (yamlio.load(text) or {}):  # a rooms labyrinth: record the layout it builds
+            from vcrl.envs.layout import layout_text
+
+            text = layout_text(lay, f"built by vcrl {__version__} from the rooms labyrinth {lay.source}")
         description = {"name": lay.name, "source": lay.source, "text": text}
         default_delta = lay.delta
     loop = dict(user.get("loop", {}))
@@ -146,6 +150,14 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         )
     if env["observation"] not in OBSERVATIONS:
         raise ConfigError(f"unknown observation {env['observation']!r}: choose one of {', '.join(OBSERVATIONS)}")
+    if env["observation"] == "local":
+        if system is not None or not lay.rooms:
+            raise ConfigError(
+                f"observation local needs a rooms labyrinth (a file with place: rooms on a grid); "
+                f"{description['source'] or description['name']} is not one"
+            )
+        if trainer not in ("ppo", "optimal"):
+            raise ConfigError(f"observation local trains with ppo or optimal in each room's local model, not {trainer}")
     if env["observation"] == "pixels":
         from vcrl.envs.pixels import PixelConfig
 
@@ -278,6 +290,13 @@ def run(config: dict, out: Path, on_event=None) -> tuple[dict, RunDir]:
 
 def resume(out: Path, on_event=None) -> tuple[dict, RunDir]:
     """Continue the run in `out` from its last complete iteration."""
+    loop, state, rundir = resumed(out, on_event)
+    state = loop.run(state)
+    return finish(loop, state, rundir), rundir
+
+
+def resumed(out: Path, on_event=None) -> tuple[ICRL, LoopState | None, RunDir]:
+    """The loop of the run in `out`, its checkpoint and its policies loaded, ready to `run` on."""
     rundir = RunDir.open(out)
     backend, icrl_cfg = rebuild(rundir)
     loop = ICRL(backend, icrl_cfg, rundir, on_event)
@@ -285,8 +304,7 @@ def resume(out: Path, on_event=None) -> tuple[dict, RunDir]:
     rundir.trim_train_log(state.iteration if state is not None else 0, backend.spec.names)
     if state is not None:
         loop.policies = rundir.load_policies(state, backend)
-    state = loop.run(state)
-    return finish(loop, state, rundir), rundir
+    return loop, state, rundir
 
 
 def loop_state(rundir: RunDir) -> LoopState | None:

@@ -32,7 +32,7 @@ import hashlib
 import io
 import json
 import math
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -258,13 +258,24 @@ _CERTIFICATE = _Fields(
         "rollouts_per_state": _POSITIVE,
         "steps": _COUNT,
     },
-    {"exact": _OrNull(_NUMBER), "violated": _boolean},
+    {"exact": _OrNull(_NUMBER), "violated": _boolean, "inherited": _text, "alpha": _UNIT},
     then=_counts_fit("successes", "trials"),
+)
+_INHERITED = _Fields(
+    {
+        "key": _text,
+        "steps": _COUNT,
+        "trained_in": _text,
+        "basis": _one_of("exact", "rollouts"),
+        "bound": _UNIT,
+        "alpha": _UNIT,
+    },
+    {"certificate": _OrNull(_CERTIFICATE)},
 )
 _ATTEMPT = _Fields(
     {
         "attempt": _POSITIVE,
-        "alpha": _CONFIDENCE,
+        "alpha": _UNIT,
         "route": _ROUTE,
         "subsystems": _Mapping(_CERTIFICATE),
         "steps": _COUNT,
@@ -329,7 +340,8 @@ _STATE = _Fields(
         "certified": _PROB,
         "pending": _List(_text),
         "self_check": _SELF_CHECK,
-    }
+    },
+    {"inherited": _Mapping(_INHERITED)},
 )
 _SUMMARY = _Fields(
     {
@@ -392,7 +404,7 @@ _CONFIG = _Fields(
         "layout": _Fields({"name": _string, "source": _string, "text": _text}, {"kind": _one_of("layout", "system")}),
         "trainer": _trainer_name,
         "env": _Fields(
-            {"observation": _one_of("index", "xyd", "pixels")},
+            {"observation": _one_of("index", "xyd", "pixels", "local")},
             {"pixels": _Fields({}, {"tile_size": _POSITIVE, "view_size": _POSITIVE, "see_through_walls": _boolean})},
         ),
         "ppo": _Mapping(),  # every PPOConfig field: checked where the run is rebuilt (vcrl.experiment.build)
@@ -470,13 +482,20 @@ def _check_names(what: str, found: Collection[str], names: Collection[str], exac
         raise _Invalid(f"{what} ({', '.join(found) or 'none'}) are not the layout's subsystems ({', '.join(names)})")
 
 
-def _check_history(records: list[dict], names: list[str]) -> None:
-    """Iteration records as the loop writes them: numbered 1, 2, ... (or one plan-only record 0), each with every
-    subsystem of the layout, steps that add up, and certification attempts numbered in order."""
+def _check_history(records: list[dict], names: list[str], start: Mapping[str, int] | None = None) -> None:
+    """Iteration records as the loop writes them: numbered 1, 2, ... (or one plan-only record 0, which a run
+    whose route is all inherited from a library certifies on before it trains: 0, 1, 2, ...), each with every
+    subsystem of the layout, steps that add up from `start` (the steps of inherited library policies), and
+    certification attempts numbered in order."""
     numbers = [r["iteration"] for r in records]
-    if numbers != list(range(1, len(records) + 1)) and numbers != [0]:
+    planned_first = bool(records) and numbers[0] == 0 and bool(records[0]["certifications"])
+    if (
+        numbers != list(range(1, len(records) + 1))
+        and numbers != [0]
+        and not (planned_first and numbers[1:] == list(range(1, len(records))))
+    ):
         raise _Invalid(f"the iterations are numbered {numbers[:12]}, not 1, 2, ...")
-    total, steps = 0, dict.fromkeys(names, 0)
+    total, steps = 0, {n: int((start or {}).get(n, 0)) for n in names}
     attempts = 0
     for r in records:
         at = f"iteration {r['iteration']}"
@@ -511,17 +530,20 @@ def _check_state(state: dict, names: list[str]) -> None:
     """A checkpoint as the loop writes it: its history (`_check_history`), and its totals agree with it."""
     history = state["history"]
     _check_names("its subsystems", list(state["subsystems"]), names)
-    _check_history(history, names)
+    _check_history(history, names, {n: v["steps"] for n, v in (state.get("inherited") or {}).items()})
     trained = [r for r in history if r["iteration"] > 0]
     if state["iteration"] != len(trained):
         raise _Invalid(f"iteration is {state['iteration']}, the history holds {len(trained)} iterations")
-    if history and not trained and state["status"] is None:
+    if history and not trained and state["status"] is None and not any(r["certifications"] for r in history):
         raise _Invalid("a plan-only history (iteration 0) belongs to a finished run, but status is null")
     last = history[-1] if history else None
     if state["total_steps"] != (last["total_steps"] if last else 0):
         raise _Invalid(f"total_steps {state['total_steps']} is not the history's")
+    inherited = state.get("inherited") or {}
+    _check_names("inherited", list(inherited), names, exact=False)
     for n, rec in state["subsystems"].items():
-        steps = last["subsystems"][n]["steps"] if last else 0
+        # before the first iteration a subsystem has the steps of the library policy it inherited, or none
+        steps = last["subsystems"][n]["steps"] if last else inherited.get(n, {}).get("steps", 0)
         if rec["steps"] != steps or (last is not None and rec["capped"] != last["subsystems"][n]["capped"]):
             raise _Invalid(f"subsystems.{n} does not agree with the last iteration of the history")
         if (rec["policy_file"] is None) != (rec["policy_sha256"] is None):
@@ -747,10 +769,19 @@ class RunDir:
             _valid(_ITERATION, record, where, "iteration record")
             out.append(record)
         try:
-            _check_history(out, names)
+            _check_history(out, names, self._inherited_steps())
         except _Invalid as exc:
             raise RunDirError(f"{p} is not a valid iteration log: {exc}") from None
         return out
+
+    def _inherited_steps(self) -> dict[str, int]:
+        """The steps of the library policies the run started from (state.json's `inherited`; {} when there is
+        none, or when state.json cannot be read, which reading state.json reports itself)."""
+        try:
+            inherited = json.loads(self._text("state.json")).get("inherited") or {}
+            return {str(n): int(v["steps"]) for n, v in inherited.items()}
+        except (RunDirError, OSError, ValueError, AttributeError, TypeError, KeyError):
+            return {}
 
     def train_log(self, names: Collection[str] | None = None) -> list[dict]:
         """train.csv as rows of strings (empty when the learner logs nothing), checked (see `_train_rows`)."""

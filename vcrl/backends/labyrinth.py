@@ -16,6 +16,8 @@ from vcrl.backends.tabular import TabularBackend
 from vcrl.backends.trainers import (
     OBSERVATIONS,
     SB3_PREFIX,
+    LocalOracleTrainer,
+    LocalPPOTrainer,
     OracleTrainer,
     PPOTrainer,
     SB3LabyrinthTrainer,
@@ -66,14 +68,22 @@ class LabyrinthBackend(TabularBackend):
             pixel_config.check_cnn()
         elif pixels is not None:
             raise ValueError("pixels settings need observation 'pixels'")
+        if observation == "local" and trainer not in TRAINERS:
+            raise ValueError(
+                f"observation local trains with trainer ppo or optimal (in each room's local model), not {trainer}"
+            )
         self.observation, self.pixels = observation, pixels
         mdp, spec = tabular_model(self.layout), self.layout.spec()
         self.ppo = ppo
         chosen: TabularTrainer
         if algorithm is not None:
             chosen = SB3LabyrinthTrainer(self.layout, mdp, spec, algorithm, sb3, observation)
+        elif trainer == "optimal" and observation == "local":
+            chosen = LocalOracleTrainer(self.layout, mdp, spec)
         elif trainer == "optimal":
             chosen = OracleTrainer(mdp, spec)
+        elif observation == "local":
+            chosen = LocalPPOTrainer(self.layout, mdp, ppo)
         else:
             chosen = PPOTrainer(self.layout, mdp, ppo, observation, pixel_config)
         super().__init__(mdp, spec, chosen)

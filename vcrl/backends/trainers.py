@@ -47,7 +47,9 @@ from vcrl.verify.montecarlo import simulate_subtask
 # measured with SB3's value-head gain 1.0, before vcrl's default became 0.0).
 # "pixels": the agent's egocentric RGB view rendered by MiniGrid (vcrl.envs.pixels; the paper's Section 6.2),
 # looked up per state, with the Nature CNN; the policy table applies the CNN to every state's image.
-OBSERVATIONS = ("index", "xyd", "pixels")
+# "local": a rooms labyrinth's subsystems each train in their room's local model (vcrl.envs.rooms) and observe
+# the local state index, so that a policy runs unchanged wherever its room is placed (task transfer).
+OBSERVATIONS = ("index", "xyd", "pixels", "local")
 
 
 def uniform_table(mdp: TabularMDP) -> np.ndarray:
@@ -251,6 +253,126 @@ class PPOTrainer(JaxPPOTrainer):
         from vcrl.learn.rollout import rollout_counts
 
         return rollout_counts(self.algo, state.params, self.env_params[subsystem], starts, n_per_start, horizon, seed)
+
+
+class LocalPPOTrainer(JaxPPOTrainer):
+    """vcrl's JAX PPO on each room subsystem's local model (`vcrl.envs.rooms.local_model`, run by
+    `vcrl.envs.tabular_jax`), with the local state index as input (`observation: local`).
+
+    A subsystem trains in its room alone: an episode fails when it leaves the
+    room or steps on another door, which is where the full labyrinth first
+    differs from the room.  The policy table over the labyrinth's states
+    applies the network to each state's local index (outside the room, a
+    fixed failure-ring input), so exact verification on the full model
+    checks the policy that runs, and the same policy file runs in any
+    labyrinth that places the room.  Every room of one size shares one
+    input size, hence one compilation.
+    """
+
+    def __init__(self, layout: Layout, mdp: TabularMDP, ppo: dict):
+        from vcrl.envs.rooms import local_model
+
+        self.layout, self.mdp, self.ppo = layout, mdp, dict(ppo)
+        missing = [c.name for c in layout.subsystems if layout.room(c.name) is None]
+        if missing:
+            raise ValueError(
+                f"observation local needs a rooms labyrinth (vcrl.envs.rooms): subsystem {missing[0]} names no room"
+            )
+        self.local = {c.name: local_model(layout, c.name) for c in layout.subsystems}
+        sizes = {m.mdp.n_states for m in self.local.values()}
+        if len(sizes) != 1:
+            raise ValueError("observation local needs every room of the labyrinth to have one size")
+
+    @cached_property
+    def algo(self):
+        from vcrl.envs import tabular_jax as tj
+        from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig
+
+        n = next(iter(self.local.values())).mdp.n_states
+        env = FunctionalEnv(tj.reset, tj.step, tj.state_index, tj.start, n_actions=3, n_categories=n)
+        return PPO(env, PPOConfig(**self.ppo))
+
+    @cached_property
+    def env_params(self) -> dict[str, Any]:
+        from vcrl.envs import tabular_jax as tj
+
+        e = max(len(m.entry) for m in self.local.values())
+        return {n: tj.make_params(m.mdp, m.entry, m.exit, m.horizon, e) for n, m in self.local.items()}
+
+    @cached_property
+    def features(self) -> dict[str, np.ndarray]:
+        """Per subsystem, the local state index of every state of the labyrinth's model."""
+        return {n: m.features(self.mdp.states) for n, m in self.local.items()}
+
+    def table(self, subsystem: str, state) -> np.ndarray:
+        import jax.numpy as jnp
+
+        return self.algo.action_probs(state.params, jnp.asarray(self.features[subsystem]))
+
+    def local_table(self, subsystem: str, state) -> np.ndarray:
+        """The policy as a table over the local model's states."""
+        import jax.numpy as jnp
+
+        n = self.local[subsystem].mdp.n_states
+        return self.algo.action_probs(state.params, jnp.arange(n, dtype=jnp.int32))
+
+    def rollouts(
+        self, subsystem: str, state, starts: np.ndarray, n_per_start: int, horizon: int, seed: int
+    ) -> tuple[np.ndarray, int]:
+        """Episodes in the room's local model from the local states of `starts` (labyrinth states)."""
+        from vcrl.learn.rollout import rollout_counts
+
+        m = self.local[subsystem]
+        rows = [m.mdp.index[s] for s in m.local_starts(starts)]
+        return rollout_counts(
+            self.algo, state.params, self.env_params[subsystem], np.array(rows, np.int32), n_per_start, horizon, seed
+        )
+
+
+class LocalOracleTrainer(OracleTrainer):
+    """The `optimal` trainer on each room subsystem's local model (`observation: local`): the stationary policy
+    greedy in the local model's finite-horizon value iteration, as a table over local states, run in any
+    labyrinth that places the room.  It charges the steps it is asked for, so task transfer and its statistical
+    certificates can be exercised, and their coverage measured, with a policy whose exact success is known."""
+
+    def __init__(self, layout: Layout, mdp: TabularMDP, spec: Spec):
+        from vcrl.envs.rooms import local_model
+
+        super().__init__(mdp, spec)
+        missing = [c.name for c in layout.subsystems if layout.room(c.name) is None]
+        if missing:
+            raise ValueError(
+                f"observation local needs a rooms labyrinth (vcrl.envs.rooms): subsystem {missing[0]} names no room"
+            )
+        self.local = {c.name: local_model(layout, c.name) for c in layout.subsystems}
+        self.features = {n: m.features(mdp.states) for n, m in self.local.items()}
+
+    def train(
+        self, subsystem: str, state: OracleState | None, n_steps: int, seed: int, on_update: OnUpdate | None = None
+    ) -> OracleState:
+        if state is None:
+            m = self.local[subsystem]
+            return OracleState(greedy_optimal_table(m.mdp, m.exit, m.horizon), int(n_steps))
+        return OracleState(state.table, state.steps + int(n_steps))
+
+    def table(self, subsystem: str, state: OracleState) -> np.ndarray:
+        return state.table[self.features[subsystem]]
+
+    def local_table(self, subsystem: str, state: OracleState) -> np.ndarray:
+        return state.table
+
+    def rollouts(
+        self, subsystem: str, state: OracleState, starts: np.ndarray, n_per_start: int, horizon: int, seed: int
+    ) -> tuple[np.ndarray, int]:
+        """Episodes in the room's local model from the local states of `starts` (labyrinth states)."""
+        m = self.local[subsystem]
+        rng = np.random.default_rng(seed)
+        return simulate_subtask(m.mdp, state.table, m.local_starts(starts), m.exit, horizon, n_per_start, rng)
+
+    def load(self, subsystem: str, path: Path) -> OracleState:
+        template = {"table": np.zeros((self.local[subsystem].mdp.n_states, self.mdp.n_actions))}
+        tree, meta = load_policy(path, template)
+        return OracleState(np.asarray(tree["table"]), int(meta["steps"]))
 
 
 # -- any Stable-Baselines3 algorithm on the MiniGrid env -------------------------------------------

@@ -22,6 +22,13 @@ File format (see vcrl/envs/layouts/labyrinth.yaml)::
     subsystems:
       - {name: c0, entry: start, exit: target, horizon: 50}
 
+A subsystem may name the room it navigates (`room: {name, entry, exit,
+origin: [x, y], size: [w, h], doors: {n: [x, y], ...}}`, door cells local to
+the room): a rooms labyrinth (`vcrl.envs.rooms`) writes these, and the
+`local` observation and task transfer need them.  A file with `place`
+instead of `map` is a rooms labyrinth, built into a layout by
+`vcrl.envs.rooms`.
+
 A state is [x, y, d] (x east, y south, d 0 east / 1 south / 2 west / 3 north);
 in entry, exit and target lists a cell [x, y] stands for its four directions,
 and the keywords `start` and `target` stand for the initial state and the
@@ -67,11 +74,50 @@ _TOP_FIELDS = {
     "task_horizon",
     "subsystems",
 }
-_SUB_FIELDS = {"name", "entry", "exit", "horizon"}
+_SUB_FIELDS = {"name", "entry", "exit", "horizon", "room"}
+_ROOM_FIELDS = {"name", "entry", "exit", "origin", "size", "doors"}
 
 
 class LayoutError(SpecError):
     """A layout file or `Layout` is malformed; the message is one line."""
+
+
+@dataclass(frozen=True)
+class RoomRef:
+    """The room a subsystem navigates: its identity (room, entry, exit) and where the room lies.
+
+    `origin` is the global cell of the room's local (0, 0) and `size` its
+    (width, height), walls included; `doors` are every door of the room file,
+    as (name, (x, y)) in local cells, whether or not this labyrinth opens them.
+    The identity (room, entry, exit) is what a subsystem library keys on.
+    """
+
+    room: str
+    entry: str
+    exit: str
+    origin: tuple[int, int]
+    size: tuple[int, int]
+    doors: tuple[tuple[str, tuple[int, int]], ...]
+
+    @property
+    def key(self) -> str:
+        """The subsystem's identity across labyrinths: 'room/entry-exit'."""
+        return f"{self.room}/{self.entry}-{self.exit}"
+
+    def contains(self, x: int, y: int) -> bool:
+        """Whether global cell (x, y) lies in the room (walls and doors included)."""
+        (ox, oy), (w, h) = self.origin, self.size
+        return ox <= x < ox + w and oy <= y < oy + h
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.room,
+            "entry": self.entry,
+            "exit": self.exit,
+            "origin": list(self.origin),
+            "size": list(self.size),
+            "doors": {n: list(c) for n, c in self.doors},
+        }
 
 
 @dataclass(frozen=True)
@@ -92,9 +138,10 @@ class Layout:
     delta: float = 0.05
     task_horizon: int | None = None  # None: 4 * width * height
     source: str = field(default="", compare=False)
+    rooms: tuple[tuple[str, RoomRef], ...] = ()  # (subsystem name, the room it navigates), rooms labyrinths only
 
     def __post_init__(self):
-        for name, kind in (("rows", tuple), ("target", frozenset), ("subsystems", tuple)):
+        for name, kind in (("rows", tuple), ("target", frozenset), ("subsystems", tuple), ("rooms", tuple)):
             object.__setattr__(self, name, kind(getattr(self, name)))
         object.__setattr__(self, "initial_state", tuple(self.initial_state))
         _check_rows(self.rows, self._where)
@@ -102,6 +149,7 @@ class Layout:
             object.__setattr__(self, "task_horizon", 4 * self.width * self.height)
         _check_dynamics(self)
         _check_states(self)
+        _check_rooms(self)
         try:
             validate(self._raw_spec(self.delta))
         except LayoutError:
@@ -169,6 +217,10 @@ class Layout:
             if c.name == name:
                 return c
         raise KeyError(f"layout '{self.name}' has no subsystem '{name}' (it has {', '.join(self.names)})")
+
+    def room(self, name: str) -> RoomRef | None:
+        """The room subsystem `name` navigates (None when the layout does not say)."""
+        return dict(self.rooms).get(name)
 
     def spec(self, delta: float | None = None) -> Spec:
         """The task specification (vcrl.spec.Spec) of this layout, validated."""
@@ -287,6 +339,24 @@ def _check_states(lay: Layout) -> None:
             _check_state(lay, s, f"subsystem '{c.name}': exit state")
 
 
+def _check_rooms(lay: Layout) -> None:
+    """Room references name subsystems of the layout, lie on the map and hold their subsystem's states."""
+    w = lay._where
+    for name, ref in lay.rooms:
+        if name not in lay.names:
+            raise LayoutError(f"{w}a room is given for subsystem '{name}', which the layout does not have")
+        (ox, oy), (rw, rh) = ref.origin, ref.size
+        if rw < 3 or rh < 3 or ox < 0 or oy < 0 or ox + rw > lay.width or oy + rh > lay.height:
+            raise LayoutError(f"{w}subsystem '{name}': its room {ref.room} does not fit on the map")
+        c = lay.subsystem(name)
+        outside = [list(s) for s in sorted(c.entry) if not ref.contains(s[0], s[1])]
+        if outside:
+            raise LayoutError(f"{w}subsystem '{name}': entry state {outside[0]} lies outside its room {ref.room}")
+        for dname, (dx, dy) in ref.doors:
+            if not (0 <= dx < rw and 0 <= dy < rh):
+                raise LayoutError(f"{w}subsystem '{name}': door {dname} of room {ref.room} lies outside the room")
+
+
 # -- reading ---------------------------------------------------------------------
 
 
@@ -396,6 +466,7 @@ def layout_from_dict(data: Any, source: str = "") -> Layout:
     default_h = data.get("horizon")
     keywords = {"target": target, "goal": goal, "start": frozenset({init})}
     subs = []
+    rooms: list[tuple[str, RoomRef]] = []
     for k, raw in enumerate(raw_subs):
         if not isinstance(raw, Mapping):
             raise LayoutError(f"{where}subsystem #{k} must be a mapping with name, entry and exit")
@@ -411,6 +482,8 @@ def layout_from_dict(data: Any, source: str = "") -> Layout:
             raise LayoutError(f"{where}subsystem '{sname}' has no 'horizon' (set it there or at the top level)")
         if isinstance(h, bool) or not isinstance(h, int) or h <= 0:
             raise LayoutError(f"{where}subsystem '{sname}' needs a positive integer horizon, got {h!r}")
+        if raw.get("room") is not None:
+            rooms.append((str(sname), _room_ref(raw["room"], f"{where}subsystem '{sname}': room")))
         subs.append(
             Subsystem(
                 name=str(sname),
@@ -436,7 +509,73 @@ def layout_from_dict(data: Any, source: str = "") -> Layout:
         delta=float(delta),
         task_horizon=task_h,
         source=source,
+        rooms=tuple(rooms),
     )
+
+
+def _pair(value: Any, what: str) -> tuple[int, int]:
+    if (
+        not isinstance(value, list | tuple)
+        or len(value) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+    ):
+        raise LayoutError(f"{what} must be a pair of integers, got {value!r}")
+    return int(value[0]), int(value[1])
+
+
+def _room_ref(data: Any, what: str) -> RoomRef:
+    if not isinstance(data, Mapping):
+        raise LayoutError(f"{what} must be a mapping with {', '.join(sorted(_ROOM_FIELDS))}")
+    _check_keys(data, _ROOM_FIELDS, "fields", f"{what} has ")
+    missing = sorted(_ROOM_FIELDS - set(data))
+    if missing:
+        raise LayoutError(f"{what} has no '{missing[0]}' field")
+    doors = data["doors"]
+    if not isinstance(doors, Mapping):
+        raise LayoutError(f"{what}: doors must be a mapping of names to cells [x, y]")
+    return RoomRef(
+        room=str(data["name"]),
+        entry=str(data["entry"]),
+        exit=str(data["exit"]),
+        origin=_pair(data["origin"], f"{what}: origin"),
+        size=_pair(data["size"], f"{what}: size"),
+        doors=tuple(sorted((str(n), _pair(c, f"{what}: door {n}")) for n, c in doors.items())),
+    )
+
+
+def layout_to_dict(layout: Layout) -> dict:
+    """The layout as layout-file data (`layout_from_dict` reads it back to an equal layout)."""
+    rooms = dict(layout.rooms)
+
+    def listed(states) -> list:
+        return [list(s) for s in sorted(states)]
+
+    subs = []
+    for c in layout.subsystems:
+        row: dict[str, Any] = {"name": c.name, "entry": listed(c.entry), "exit": listed(c.exit), "horizon": c.horizon}
+        if c.name in rooms:
+            row["room"] = rooms[c.name].to_dict()
+        subs.append(row)
+    return {
+        "name": layout.name,
+        "map": list(layout.rows),
+        "slip": {"probability": layout.slip, "convention": layout.convention},
+        "initial_state": list(layout.initial_state),
+        "target": listed(layout.target),
+        "delta": layout.delta,
+        "task_horizon": layout.task_horizon,
+        "subsystems": subs,
+    }
+
+
+def layout_text(layout: Layout, note: str = "") -> str:
+    """The layout as a layout file (YAML), `note` as its first comment line: what a run records for a rooms
+    labyrinth, so that the run rebuilds without the room files."""
+    data = layout_to_dict(layout)
+    rows = data.pop("map")
+    head = (f"# {note}\n" if note else "") + yaml.safe_dump({"name": data.pop("name")})
+    body = yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=120)
+    return head + "map: |\n" + "".join(f"  {r}\n" for r in rows) + body
 
 
 def resolve_layout_path(name_or_path: str | Path) -> Path:
@@ -464,4 +603,8 @@ def load_layout(name_or_path: str | Path | Layout) -> Layout:
         data = yamlio.load(text)
     except yaml.YAMLError as exc:
         raise LayoutError(f"{source}: not valid YAML at {yamlio.describe(exc)}") from None
+    if isinstance(data, Mapping) and "place" in data:  # a rooms labyrinth: rooms placed on a grid
+        from vcrl.envs.rooms import labyrinth_from_dict
+
+        return labyrinth_from_dict(data, source=source, base=path.parent)
     return layout_from_dict(data, source=source)

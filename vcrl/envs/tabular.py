@@ -10,6 +10,7 @@ Actions: 0 turn left (d -> d - 1 mod 4), 1 turn right (d -> d + 1 mod 4),
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +40,11 @@ def slip_matrix(p: float, convention: str = "paper") -> np.ndarray:
 
 def move(layout: Layout, state: State, action: int) -> State:
     """The deterministic result of `action` actually happening in `state` (lava absorbs)."""
+    return _move(layout.cells, state, action)
+
+
+def _move(cells: np.ndarray, state: State, action: int) -> State:
     x, y, d = state
-    cells = layout.cells
     if cells[x, y] == LAVA:
         return state
     if action == LEFT:
@@ -60,12 +64,34 @@ def tabular_model(layout: Layout | str | Path) -> TabularMDP:
     next_states[s, :, k] does not depend on a.  Lava rows are one self-loop.
     """
     layout = load_layout(layout)
-    states = layout.states
+    return grid_model(layout.cells, layout.slip, layout.convention, layout.states)
+
+
+def grid_model(
+    cells: np.ndarray, slip: float, convention: str = "paper", states: Sequence[State] | None = None
+) -> TabularMDP:
+    """The MDP of a (W, H) grid of FLOOR, WALL and LAVA cells (`tabular_model`'s dynamics).
+
+    `states` defaults to every non-wall (x, y, d) in lexicographic order.  Wall
+    states may be listed too (a room's local model keeps one index per cell);
+    they are absorbing self-loops, unreachable from any other state.  Moves
+    must stay on the grid: a non-wall cell on the grid's edge needs a wall or
+    lava beyond it.
+    """
+    cells = np.asarray(cells)
+    if states is None:
+        w, h = cells.shape
+        states = [(x, y, d) for x in range(w) for y in range(h) if cells[x, y] != WALL for d in range(4)]
+    states = tuple(states)
     index = {s: i for i, s in enumerate(states)}
     n = len(states)
-    outcome = np.array([[index[move(layout, s, b)] for b in range(3)] for s in states], dtype=np.int64)
+    wall = np.array([cells[x, y] == WALL for x, y, _ in states], dtype=bool)
+    outcome = np.array(
+        [[i] * 3 if wall[i] else [index[_move(cells, s, b)] for b in range(3)] for i, s in enumerate(states)],
+        dtype=np.int64,
+    ).reshape(n, 3)
     next_states = np.broadcast_to(outcome[:, None, :], (n, 3, 3)).copy()
-    probs = np.broadcast_to(slip_matrix(layout.slip, layout.convention), (n, 3, 3)).copy()
-    absorbing = np.array([layout.cells[x, y] == LAVA for x, y, _ in states], dtype=bool)
+    probs = np.broadcast_to(slip_matrix(slip, convention), (n, 3, 3)).copy()
+    absorbing = np.array([cells[x, y] == LAVA for x, y, _ in states], dtype=bool) | wall
     probs[absorbing] = [1.0, 0.0, 0.0]  # a self-loop of probability exactly 1
     return TabularMDP(states=states, actions=ACTIONS, next_states=next_states, probs=probs, absorbing=absorbing)

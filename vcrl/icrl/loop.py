@@ -26,6 +26,15 @@ Two estimators, two kinds of guarantee:
   with confidence 1 - alpha whatever the loop looked at before.  A failed
   attempt's alpha is spent, and its short subsystems are trained again.
 
+Task transfer (`vcrl.transfer`) may start a run with subsystems inherited
+from a library (`LoopState.inherited`): their policies, and in rollouts mode
+their final certifications from earlier runs.  An inherited certificate
+stands in an attempt while its subsystem is not trained again; the alpha of
+every inherited certificate is charged to the run from the start, and the
+attempts share only alpha - that (so the run's confidence is still
+1 - alpha).  An attempt whose route stands wholly on inherited certificates
+draws no rollouts and spends no alpha.
+
 The run ends `infeasible` when no route can reach 1 - delta under the caps
 (the reason says, for each blocking cap, whether it is sigma* or a budget
 cap), and `budget_exhausted` when the global step budget, or the number of
@@ -203,8 +212,12 @@ class ICRL:
         influence another decision."""
         cfg, be = self.config, self.backend
         j = state.attempts + 1
-        alpha_j = attempt_alpha(cfg.alpha, j)
         finite = Capability.FINITE_ENTRY in be.capabilities
+        # library bounds (task transfer) keep their own alpha, charged to this run: its attempts share the rest
+        inherited = {n: state.inherits(n) for n in route if state.inherits(n) is not None}
+        assert finite or not state.inherited, "library bounds are per entry state (finite entry sets only)"
+        fresh = [n for n in route if n not in inherited]
+        alpha_j = attempt_alpha(cfg.alpha - state.alpha_inherited, j) if fresh or not finite else 0.0
         e2e_alpha = 0.0 if finite else alpha_j / 2  # the end-to-end certificate grants; the HLM bound is reported
         spec_p = planning_spec(self.spec, state)
         working = np.array([spec_p.subsystem(n).estimate for n in route])
@@ -212,13 +225,25 @@ class ICRL:
         alloc = allocate(np.zeros(len(route)), working, target)
         assert alloc is not None, "certification is only attempted when the working values meet 1 - delta"
         requirements = dict(zip(route, (float(x) for x in alloc[0]), strict=True))
-        share = (alpha_j - e2e_alpha) / len(route)
-        n_states = sum(len(self.spec.subsystem(n).entry) for n in route)
-        power = CERTIFY_POWER ** (1.0 / n_states)  # every entry state of every route subsystem must pass
+        share = (alpha_j - e2e_alpha) / max(1, len(fresh))
+        n_states = sum(len(self.spec.subsystem(n).entry) for n in fresh)
+        power = CERTIFY_POWER ** (1.0 / max(1, n_states))  # every entry state of every fresh subsystem must pass
         subs: dict[str, dict] = {}
         steps = 0
         for name in route:
             c = self.spec.subsystem(name)
+            lib = inherited.get(name)
+            if lib is not None:  # the library's final certification of this very policy: no rollouts drawn here
+                entry = dict(lib["certificate"]) | {"steps": 0, "inherited": lib["key"], "alpha": lib["alpha"]}
+                rec = state.subsystems[name]
+                if self.exact is not None:
+                    assert rec.exact is not None
+                    entry["exact"] = rec.exact
+                    entry["violated"] = bool(entry["bound"] > rec.exact + 1e-12)
+                    state.self_check["bounds"] += 1
+                    state.self_check["violations"] += int(entry["violated"])
+                subs[name] = entry
+                continue
             per_state = rollouts_to_certify(requirements[name], cfg.certify_margin, share, power)
             seed = derive_seed(cfg.seed, j, self.spec.names.index(name), _CERTIFY)
             est = be.estimate(name, self.policies.get(name), per_state * len(c.entry), 1.0 - share, seed)
@@ -354,12 +379,26 @@ class ICRL:
                     state.status = "budget_exhausted"
                     state.reason = f"{cfg.max_certifications} certification attempts made, none passed"
                     break
+                if not state.history:  # every route subsystem inherited (task transfer): record the plan first
+                    t0 = time.perf_counter()
+                    record = self._evaluate(state, dec, None, 0, 0.0)
+                    record["iteration"] = 0
+                    record["wall_time_s"] = time.perf_counter() - t0
+                    state.history.append(record)
                 passed = self._certify(state, tuple(dec.path))
                 state.elapsed_s = time.perf_counter() - t_start
                 if passed:
+                    last = state.history[-1]["certifications"][-1]
+                    lib = [n for n, d in last["subsystems"].items() if "inherited" in d]
+                    how = (
+                        "on fresh rollouts"
+                        if not lib
+                        else f"from library certificates of {', '.join(lib)}"
+                        + (" and fresh rollouts" if len(lib) < len(last["subsystems"]) else "")
+                    )
                     state.status = "satisfied"
                     state.reason = (
-                        f"certified on fresh rollouts at attempt {state.attempts}: the guaranteed success reaches "
+                        f"certified {how} at attempt {state.attempts}: the guaranteed success reaches "
                         f"1 - delta with confidence {cfg.confidence:g}"
                     )
                     break

@@ -41,6 +41,20 @@ class LoopState:
     certified: float = 0.0  # the HLM value of the passing attempt's bounds (0 until one passes)
     pending: list[str] = field(default_factory=list)  # failed in the last attempt: train before the next
     self_check: dict[str, int] = field(default_factory=lambda: {"bounds": 0, "violations": 0})
+    # task transfer: subsystems adopted from a library, name -> {key, steps, trained_in, basis, bound, alpha,
+    # certificate}; a library bound applies while the subsystem still has `steps` steps (not trained again), and
+    # its alpha is charged to this run whether or not the final route uses it (the route is chosen after)
+    inherited: dict[str, dict] = field(default_factory=dict)
+
+    @property
+    def alpha_inherited(self) -> float:
+        """The alpha of the library bounds this run may use (rollouts mode): part of its own alpha budget."""
+        return float(sum(v["alpha"] for v in self.inherited.values()))
+
+    def inherits(self, name: str) -> dict | None:
+        """The library certificate `name` still stands on (None once it has been trained here)."""
+        v = self.inherited.get(name)
+        return v if v is not None and self.subsystems[name].steps == v["steps"] else None
 
     def to_dict(self) -> dict:
         return asdict(self)

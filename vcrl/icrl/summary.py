@@ -23,10 +23,23 @@ def guarantee_statement(state: LoopState, config: ICRLConfig) -> str:
             if "end_to_end" in last
             else "on fresh rollouts of each route subsystem from every entry state"
         )
+        lib = [n for n, d in last["subsystems"].items() if "inherited" in d]
+        if lib and "end_to_end" not in last:  # task transfer: some route subsystems stand on library certificates
+            how = (
+                f"per route subsystem and entry state: {', '.join(lib)} by their final certifications in earlier "
+                "runs (library bounds of the room's local model, which the labyrinth's success is at least)"
+                + (", the others on fresh rollouts" if len(lib) < len(last["subsystems"]) else "")
+            )
         return (
             f"the composed system succeeds with probability at least {g:.6g} with confidence {config.confidence:g} "
             f"(certified {how}; alpha {config.alpha:.3g} covers all {state.attempts} certification "
-            f"attempts, {state.alpha_spent:.3g} of it spent)"
+            f"attempts, {state.alpha_spent:.3g} of it spent"
+            + (
+                f", and the {len(state.inherited)} library bounds this run could use, {state.alpha_inherited:.3g} of it"
+                if state.inherited
+                else ""
+            )
+            + ")"
         )
     return (
         f"no statistical guarantee: no certification attempt passed ({state.attempts} made, "
