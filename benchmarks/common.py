@@ -18,8 +18,7 @@ def child_env(jax_cache: str | None = None) -> dict:
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     for k in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
         env.pop(k, None)
-    if jax_cache:
-        env["JAX_COMPILATION_CACHE_DIR"] = jax_cache
+    env["VCRL_JAX_CACHE"] = jax_cache or "off"  # vcrl's default cache (vcrl.jaxsetup) would hide the compile
     return env
 
 

@@ -241,6 +241,18 @@ def block_transfer_coverage() -> str:
     return "\n".join(lines) + "\n"
 
 
+def block_startup() -> str:
+    """Cold against warm start with the compilation cache, from startup.md."""
+    rows = {r["quantity"]: r for r in md_tables(RESULTS / "startup.md")[0]}
+    whole, first = rows["whole process, s (median)"], rows["first iteration, s (median)"]
+    cpu = re.search(r", on (.+?) \(\d+ cores", (RESULTS / "startup.md").read_text())
+    return (
+        f"  `vcrl run labyrinth` on {cpu.group(1) if cpu else 'the benchmark machine'} "
+        f"(`benchmarks/results/startup.md`): {whole['cold']} s cold, {whole['warm']} s warm for the whole process "
+        f"(first iteration {first['cold']} s against {first['warm']} s); the rest is training.\n"
+    )
+
+
 def block_sb3() -> str:
     """SB3's PPO beside vcrl's JAX PPO on the labyrinth, from sb3-icrl.md."""
     per_run, medians = md_tables(RESULTS / "sb3-icrl.md")[:2]
@@ -379,6 +391,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "dynamic": block_dynamic,
     "transfer": block_transfer,
     "transfer-coverage": block_transfer_coverage,
+    "startup": block_startup,
     "sb3": block_sb3,
     "commands": block_commands,
 }

@@ -512,3 +512,30 @@ def test_a_transfer_killed_in_the_middle_of_a_labyrinth_resumes_to_the_uninterru
     assert {k: (e.steps, e.policy_sha256, e.bound) for k, e in a.entries.items()} == {
         k: (e.steps, e.policy_sha256, e.bound) for k, e in b.entries.items()
     }
+
+
+def _bad_rows(record: dict) -> list[tuple[str, object]]:
+    """transfer.json variants a reader must refuse: (what, the record)."""
+    rows = record["labyrinths"]
+    return [
+        ("labyrinths is a number", {**record, "labyrinths": 5}),
+        ("a row without its run", {**record, "labyrinths": [{k: v for k, v in rows[0].items() if k != "run"}]}),
+        ("an unknown status", {**record, "labyrinths": [{**rows[0], "status": "great"}]}),
+        ("a run outside the directory", {**record, "labyrinths": [{**rows[0], "run": "../elsewhere"}]}),
+        ("a finished row with text steps", {**record, "labyrinths": [{**rows[0], "training_steps": "many"}]}),
+        ("a finished row after an open one", {**record, "labyrinths": [{**rows[0], "status": None}, rows[1]]}),
+        ("a text seed", {**record, "seed": "zero"}),
+    ]
+
+
+@pytest.mark.parametrize("case", range(7))
+def test_a_corrupt_transfer_record_is_one_line_and_changes_nothing(transfer, tmp_path, case):
+    copy = tmp_path / "out"
+    shutil.copytree(transfer[0], copy)
+    record = json.loads((copy / "transfer.json").read_text())
+    what, bad = _bad_rows(record)[case]
+    (copy / "transfer.json").write_text(json.dumps(bad))
+    before = snapshot(copy)
+    line = one_line_error(*main_inprocess("transfer", SEQUENCE, "--out", copy, "--no-report"), "transfer.json")
+    assert "not a transfer record" in line, (what, line)
+    assert snapshot(copy) == before, what

@@ -23,7 +23,9 @@ from __future__ import annotations
 import functools
 import os
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
+from vcrl.jaxsetup import jax_defaults
+
+os.environ.update(jax_defaults())  # before JAX is imported: the CPU, and the compilation cache
 
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass

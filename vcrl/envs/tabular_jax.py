@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
+from vcrl.jaxsetup import jax_defaults
+
+os.environ.update(jax_defaults())  # before JAX is imported: the CPU, and the compilation cache
 
 from collections.abc import Collection
 from dataclasses import dataclass

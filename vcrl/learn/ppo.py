@@ -21,7 +21,9 @@ import dataclasses
 import math
 import os
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
+from vcrl.jaxsetup import jax_defaults
+
+os.environ.update(jax_defaults())  # before JAX is imported: the CPU, and the compilation cache
 
 from collections.abc import Callable
 from dataclasses import dataclass, field

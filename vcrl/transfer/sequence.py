@@ -267,9 +267,61 @@ def _read_record(out: Path) -> dict | None:
         import json
 
         data = check_version(json.loads(p.read_text()), p)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, RecursionError) as exc:
         raise TransferError(f"{p} cannot be read: {' '.join(str(exc).split())}") from None
+    problem = _record_problem(data)
+    if problem:
+        raise TransferError(f"{p} is not a transfer record this vcrl wrote: {problem}")
     return data
+
+
+_ROW_TYPES: dict[str, tuple[type, ...]] = {
+    "labyrinth": (str,),
+    "file": (str,),
+    "run": (str,),
+    "reused_available": (dict,),
+    "refused": (dict,),
+    "planned_before_steps": (dict,),
+}
+_DONE_TYPES: dict[str, tuple[type, ...]] = {
+    "route": (list,),
+    "trained": (list,),
+    "reused": (list,),
+    "training_steps": (int,),
+    "estimation_steps": (int,),
+    "guaranteed_success": (int, float),
+    "trained_in": (dict,),
+    "library_added": (list,),
+}
+
+
+def _record_problem(data: dict) -> str | None:
+    """What is wrong with the shape of a transfer.json (the fields this module reads), or None."""
+    if (
+        not isinstance(data.get("sequence"), str)
+        or isinstance(data.get("seed"), bool)
+        or not isinstance(data.get("seed"), int)
+    ):
+        return "it needs a sequence name and an integer seed"
+    rows = data.get("labyrinths")
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        return "labyrinths must be a list of rows"
+    for k, row in enumerate(rows, 1):
+        status = row.get("status")
+        if status is not None and status not in ("satisfied", "infeasible", "budget_exhausted"):
+            return f"row {k}: unknown status {status!r}"
+        if status is not None and any(r.get("status") is None for r in rows[: k - 1]):
+            return f"row {k} is finished after an unfinished one"
+        wanted = {**_ROW_TYPES, **(_DONE_TYPES if status is not None else {})}
+        for name, kinds in wanted.items():
+            v = row.get(name)
+            if isinstance(v, bool) or not isinstance(v, kinds):
+                return f"row {k}: {name} must be {' or '.join(t.__name__ for t in kinds)}, got {v!r}"
+        if "/" in row["run"] or row["run"].startswith("."):
+            return f"row {k}: run must be a directory name, got {row['run']!r}"
+        if not all(isinstance(v, dict) and isinstance(v.get("steps"), int) for v in row["reused_available"].values()):
+            return f"row {k}: reused_available must map subsystems to what was checked"
+    return None
 
 
 def _write_record(out: Path, record: dict) -> None:

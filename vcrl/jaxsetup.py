@@ -1,0 +1,67 @@
+"""JAX's settings for vcrl, applied before JAX is first imported: the CPU, and a persistent compilation cache.
+
+Every module that imports JAX applies `jax_defaults()` to the environment
+first.  They are defaults only, so what a user sets wins:
+
+- `JAX_PLATFORMS=cpu` (vcrl runs on the CPU; set it to use an accelerator).
+- JAX's persistent compilation cache in the user's cache directory,
+  `$XDG_CACHE_HOME/vcrl/jax-<jax>-<jaxlib>` (default `~/.cache/...`), so that
+  a second run of the same shapes loads the compiled PPO update, rollouts
+  and policy tables instead of compiling them again (every compile of at
+  least 0.1 s; the same executables, so results do not change).  The
+  directory is keyed by the JAX and jaxlib versions; within it JAX keys each
+  entry by the computation, the backend and the compiler flags.  The cache
+  has a size cap (`JAX_COMPILATION_CACHE_MAX_SIZE`, 2 GiB), which turns on
+  JAX's least-recently-used eviction and, with it, a file lock around every
+  read and write, so concurrent runs never read an entry half-written
+  (without the `filelock` package, which the lock needs, there is no cache).
+  `VCRL_JAX_CACHE=off` turns the cache off; `VCRL_JAX_CACHE=DIR` puts it in
+  DIR; a `JAX_COMPILATION_CACHE_DIR` of the user's own is left as it is.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from importlib import metadata
+from pathlib import Path
+
+CACHE_MAX_BYTES = 2 * 1024**3
+MIN_COMPILE_SECS = 0.1
+OFF = ("0", "off", "false", "no", "none")
+
+
+def cache_dir() -> Path | None:
+    """Where the compilation cache goes (None when turned off)."""
+    chosen = os.environ.get("VCRL_JAX_CACHE", "").strip()
+    if chosen.lower() in OFF:
+        return None
+    if chosen:
+        return Path(chosen).expanduser()
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    versions = []
+    for pkg in ("jax", "jaxlib"):
+        try:
+            versions.append(metadata.version(pkg))
+        except metadata.PackageNotFoundError:
+            versions.append("unknown")
+    return base / "vcrl" / f"jax-{versions[0]}-{versions[1]}"
+
+
+def jax_defaults() -> dict[str, str]:
+    """vcrl's JAX settings as environment variables, those the user has set left out: apply them with
+    `os.environ.update(jax_defaults())` before `import jax`."""
+    out = {"JAX_PLATFORMS": "cpu"}
+    where = cache_dir()
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ and where is not None and importlib.util.find_spec("filelock"):
+        try:
+            where.mkdir(parents=True, exist_ok=True)
+        except OSError:  # an unwritable cache directory: run without the cache rather than fail
+            pass
+        else:  # without filelock (the eviction lock) there is no shared cache
+            out["JAX_COMPILATION_CACHE_DIR"] = str(where)
+            out["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(CACHE_MAX_BYTES)
+            # JAX caches only compiles of at least 1 s by default; vcrl's policy tables and rollouts compile in
+            # 0.1-1 s each, and a run has a dozen of them
+            out["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(MIN_COMPILE_SECS)
+    return {k: v for k, v in out.items() if k not in os.environ}
