@@ -30,7 +30,7 @@ def python_blocks() -> list[str]:
 
 def test_python_api_example_runs():
     blocks = python_blocks()
-    assert len(blocks) == 2
+    assert len(blocks) == 3
     scope: dict = {}
     exec(compile(blocks[0], str(README), "exec"), scope)
     result, plan, mdp, best = scope["result"], scope["plan"], scope["mdp"], scope["best"]
@@ -54,6 +54,22 @@ def test_load_run_example_runs(tmp_path, monkeypatch):
     summary = json.loads((tmp_path / "runs" / "s3" / "summary.json").read_text())
     assert summary.pop("schema_version") == 2 and scope["run"].summary == summary  # the reader checks the version
     assert scope["policy"].kind == "greedy" and scope["done"]
+
+
+def test_transfer_example_runs(tmp_path, monkeypatch):
+    """The third block, in a copy of examples/transfer at the path it names (real JAX PPO, about 25 s)."""
+    import shutil
+
+    shutil.copytree(REPO / "examples" / "transfer", tmp_path / "examples" / "transfer")
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    exec(compile(python_blocks()[2], str(README), "exec"), scope)
+    rows = scope["record"]["labyrinths"]
+    assert [len(r["trained"]) for r in rows] == [3, 1, 2, 0]  # from the labyrinth files' comments
+    assert rows[-1]["training_steps"] == 0 and rows[-1]["planned_before_steps"]["value"] >= 0.95
+    entry = scope["entry"]
+    assert entry.basis == "exact" and entry.trained_in == "transfer-2"  # the lava room trains in labyrinth 2
+    assert (tmp_path / "runs" / "tr" / "library" / "library.json").is_file()
 
 
 def test_two_setup_commands():

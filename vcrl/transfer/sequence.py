@@ -35,6 +35,7 @@ run directory, whose state.json holds the reused policies from the start.
 
 from __future__ import annotations
 
+import json
 import shutil
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -264,8 +265,6 @@ def _read_record(out: Path) -> dict | None:
     if not p.exists():
         return None
     try:
-        import json
-
         data = check_version(json.loads(p.read_text()), p)
     except (OSError, ValueError, RecursionError) as exc:
         raise TransferError(f"{p} cannot be read: {' '.join(str(exc).split())}") from None
@@ -355,6 +354,11 @@ def run_transfer(
         label = config["layout"]["name"]
         run_path = out / f"{k}-{label}"
         row = rows[k - 1] if len(rows) >= k else None
+        if row is not None and row["labyrinth"] != label:
+            raise TransferError(
+                f"{out / RECORD} has {row['labyrinth']} as labyrinth {k}; the sequence now has {label} there: "
+                "choose another --out"
+            )
         if row is not None and row.get("status") is not None:
             emit({"event": "transfer_skip", "labyrinth": label, "row": row})
             continue
