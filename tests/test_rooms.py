@@ -484,3 +484,56 @@ def test_a_change_beyond_reach_within_the_horizon_keeps_the_fingerprint(tmp_path
     assert local_value(base, greedy_local(base)) > 0.3
     # the far cell is really in the room: with the default horizon it does change the fingerprint
     assert lava_model(tmp_path / "far40", cell=(5, 1))[0].fingerprint != labyrinth(2)[2]["lava.w-s"].fingerprint
+
+
+# ---------------------------------------------------------------- fuzz: bad input is one LayoutError, never a crash
+
+_JSONISH = st.recursive(
+    st.none() | st.booleans() | st.integers(-3, 9) | st.floats(allow_nan=True) | st.text("#.LDSGnsew0123 ", max_size=8),
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.sampled_from(["n", "s", "e", "w", "x"]), inner, max_size=3)
+    ),
+    max_leaves=12,
+)
+_ROOM_KEYS = ["name", "map", "doors", "points", "horizon", "subsystems", "bogus"]
+_LAB_KEYS = ["name", "rooms", "place", "connect", "start", "goal", "slip", "delta", "task_horizon", "bogus"]
+
+
+def _mutated(base: dict, keys: list[str], data) -> dict:
+    """`base` with some keys dropped and some replaced by arbitrary JSON-like values."""
+    out = dict(base)
+    for k in data.draw(st.lists(st.sampled_from(keys), max_size=3, unique=True), label="replace"):
+        out[k] = data.draw(_JSONISH, label=k)
+    for k in data.draw(st.lists(st.sampled_from(keys), max_size=2, unique=True), label="drop"):
+        out.pop(k, None)
+    return out
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_a_mangled_room_file_is_a_layout_error_or_a_room(data):
+    from vcrl.envs.rooms import Room, room_from_dict
+
+    base = yaml.safe_load((TRANSFER / "rooms" / "lava.yaml").read_text())
+    mangled = _mutated(base, _ROOM_KEYS, data)
+    try:
+        room = room_from_dict(mangled, "fuzz.yaml")
+    except LayoutError as exc:
+        assert "\n" not in str(exc) and str(exc).startswith("fuzz.yaml: ")
+    else:
+        assert isinstance(room, Room) and room.subsystems
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_a_mangled_labyrinth_file_is_a_layout_error_or_a_layout(data):
+    from vcrl.envs.rooms import labyrinth_from_dict
+
+    base = yaml.safe_load((TRANSFER / "labyrinth-3.yaml").read_text())
+    mangled = _mutated(base, _LAB_KEYS, data)
+    try:
+        lay = labyrinth_from_dict(mangled, "fuzz.yaml", base=TRANSFER)
+    except LayoutError as exc:
+        assert "\n" not in str(exc)
+    else:
+        assert lay.rooms and all(lay.room(c.name) is not None for c in lay.subsystems)

@@ -168,7 +168,10 @@ def room_from_dict(data: Any, source: str) -> Room:
     if len(set(doors.values())) != len(doors):
         raise LayoutError(f"{w}two doors are named on one cell")
     points: dict[str, tuple[int, int, int | None]] = {}
-    for n, p in (data.get("points") or {}).items():
+    raw_points = data.get("points") or {}
+    if not isinstance(raw_points, Mapping):
+        raise LayoutError(f"{w}points must be a mapping of names to cells [x, y] or {{cell, direction}}")
+    for n, p in raw_points.items():
         n = str(n)
         if n in doors:
             raise LayoutError(f"{w}point {n} has the name of a door")
@@ -248,6 +251,8 @@ def labyrinth_from_dict(data: Any, source: str = "", base: str | Path = ".") -> 
         if key not in data:
             raise LayoutError(f"{where}the labyrinth has no '{key}' field")
     name = str(data.get("name") or (Path(source).stem if source else "labyrinth"))
+    if not isinstance(data.get("rooms", "rooms"), str):
+        raise LayoutError(f"{where}'rooms' must be the directory of the room files, got {data['rooms']!r}")
     room_dir = Path(base) / str(data.get("rooms", "rooms"))
     places = data["place"]
     if not isinstance(places, list) or not places:
@@ -289,7 +294,10 @@ def labyrinth_from_dict(data: Any, source: str = "", base: str | Path = ".") -> 
                 if c in ".L":
                     grid[oy + y][ox + x] = c
     opened: dict[str, set[str]] = {n: set() for n in rooms}
-    for k, pair in enumerate(data.get("connect") or []):
+    connections = data.get("connect") or []
+    if not isinstance(connections, list):
+        raise LayoutError(f"{where}'connect' must be a list of pairs [ROOM.DOOR, ROOM.DOOR]")
+    for k, pair in enumerate(connections):
         if not isinstance(pair, list) or len(pair) != 2 or not all(isinstance(d, str) for d in pair):
             raise LayoutError(f"{where}connect #{k} must be a pair [ROOM.DOOR, ROOM.DOOR], got {pair!r}")
         cells = []
