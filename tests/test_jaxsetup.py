@@ -79,7 +79,8 @@ def test_a_second_run_loads_the_compiled_update_and_ends_the_same(tmp_path):
             "loop": {"n_train": 2048, "n_max": 4096, "rollouts": 20, "estimate_rollouts": 20},
         },
     )
-    env = cli_env({"VCRL_JAX_CACHE": str(cache)})
+    # every compile is cached (by default only those of 0.1 s or more, a set that moves with the machine's load)
+    env = cli_env({"VCRL_JAX_CACHE": str(cache), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"})
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     results = []
     for k in range(2):
