@@ -113,21 +113,31 @@ def test_the_alpha_ledger_of_every_run_stays_within_its_confidence(stat):
 
 
 def test_only_final_certifications_enter_the_library_each_with_its_counts_and_alpha(stat):
+    """A library entry is its run's passing attempt's certificate of the subsystem, charged the alpha shares of
+    every attempt of that run that certified the subsystem afresh (the passing one is a selection among them)."""
     seq, out, record = stat
     lib = Library.open(out / "library")
     assert {e.basis for e in lib.entries.values()} == {"rollouts"}
-    passing = {}
+    passing, charged = {}, {}
     for row in record["labyrinths"]:
         state = json.loads((out / row["run"] / "state.json").read_text())
-        for r in state["history"]:
-            for a in r["certifications"]:
-                if a["passed"]:
-                    passing |= {n: d for n, d in a["subsystems"].items() if "inherited" not in d}
+        attempts = [a for r in state["history"] for a in r["certifications"]]
+        for a in attempts:
+            if a["passed"]:
+                for n, d in a["subsystems"].items():
+                    if "inherited" not in d:
+                        passing[n] = d
+                        charged[n] = sum(
+                            1.0 - b["subsystems"][n]["confidence"]
+                            for b in attempts
+                            if n in b["subsystems"] and "inherited" not in b["subsystems"][n]
+                        )
     assert {n.replace(".", "/", 1) for n in passing} == set(lib.entries)
     for key, e in lib.entries.items():
         d = passing[key.replace("/", ".", 1)]
         assert e.certificate["successes"] == d["successes"] and e.certificate["trials"] == d["trials"]
-        assert e.alpha == pytest.approx(1.0 - d["confidence"], abs=1e-15)
+        assert e.alpha == pytest.approx(charged[key.replace("/", ".", 1)], abs=1e-15)
+        assert e.alpha >= 1.0 - d["confidence"] - 1e-15
         recomputed = min(cp_lower(k, t, d["confidence"]) for k, t in zip(d["successes"], d["trials"], strict=True))
         assert e.bound == pytest.approx(recomputed, abs=1e-12)
         # a bound of the room's local model: below the greedy policy's exact local success (seed 0)

@@ -9,8 +9,10 @@ success with its `basis` ("exact": exact on the local model for the
 policy's float64 table, so `alpha` is 0); the rollout `estimate`; the
 training `steps`; the `capability` bound (inf sigma* on the local model);
 or, basis "rollouts", the Clopper-Pearson bound of the run's *final*
-certification of that policy (its per-entry-state counts in `certificate`,
-its share of the run's alpha in `alpha`), never a working estimate;
+certification of that policy (its per-entry-state counts in `certificate`),
+never a working estimate, with `alpha` the shares of every attempt of that
+run that certified the subsystem (only the passing one is kept: a
+selection, which the union over attempts covers);
 where it was trained; the trainer settings; and the room's local
 `fingerprint` with the `local_model` description it hashes (so that a
 mismatch can be explained).  Every write is atomic: the policy file
@@ -95,10 +97,10 @@ class LibraryEntry:
                 recomputed = cert.bound
             except (KeyError, TypeError, ValueError) as exc:
                 raise LibraryError(f"{where}: its certificate is not one ({type(exc).__name__})") from None
-            if abs(recomputed - float(entry.bound)) > 1e-12 or abs(1.0 - cert.confidence - float(entry.alpha)) > 1e-12:
+            if abs(recomputed - float(entry.bound)) > 1e-12 or float(entry.alpha) < 1.0 - cert.confidence - 1e-12:
                 raise LibraryError(
                     f"{where}: its bound {entry.bound!r} and alpha {entry.alpha!r} are not those of its certificate "
-                    f"({recomputed!r} at confidence {cert.confidence!r})"
+                    f"({recomputed!r} at confidence {cert.confidence!r}, so at least alpha {1 - cert.confidence!r})"
                 )
         return entry
 

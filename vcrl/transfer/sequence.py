@@ -25,7 +25,8 @@ only what the decomposition still asks for, preferring routes through
 reused subsystems since their gaps are small.  After the run, the
 subsystems trained in it enter the library: with estimator exact each with
 its exact local bound, with rollouts only those of the passing (final)
-certification, with its bound, counts and alpha share.
+certification, with its bound and counts, charged the alpha shares of
+every attempt of the run that certified it.
 
 transfer.json (atomic, versioned) has one row per labyrinth; a killed
 `vcrl transfer` resumes: a finished labyrinth is skipped (its library
@@ -202,15 +203,28 @@ def update_library(
     library: Library, backend, loop, state, label: str, order: int, adopted: Mapping[str, int]
 ) -> list[str]:
     """Enter the subsystems this labyrinth trained: exact runs, every one with its exact local bound; rollouts
-    runs, only those of the passing (final) certification attempt, with its bound, counts and alpha share."""
+    runs, only those of the passing (final) certification attempt, with its bound and counts, charged the alpha
+    shares of all the run's attempts that certified it (the stored bound is the one that passed)."""
     from vcrl.verify.certify import SubsystemCertificate
 
     added = []
     settings = trainer_settings(backend)
     final: dict[str, dict] = {}
     if loop.statistical:
-        passing = [a for r in state.history for a in r.get("certifications", []) if a["passed"]]
+        attempts = [a for r in state.history for a in r.get("certifications", [])]
+        passing = [a for a in attempts if a["passed"]]
         final = {n: d for n, d in passing[-1]["subsystems"].items() if "inherited" not in d} if passing else {}
+        # the alpha a stored bound carries: the shares of *every* attempt that certified the subsystem afresh in
+        # this run, since only a passing attempt's bound is stored (a selection; the union over attempts covers it)
+        charged = {
+            n: sum(
+                1.0 - d["confidence"]
+                for a in attempts
+                for m, d in a["subsystems"].items()
+                if m == n and "inherited" not in d
+            )
+            for n in final
+        }
     for c in backend.spec.subsystems:
         rec = state.subsystems[c.name]
         policy = loop.policies.get(c.name)
@@ -226,7 +240,7 @@ def update_library(
         if loop.statistical:
             cert = SubsystemCertificate.from_dict(final[c.name])
             certificate = cert.to_dict() | {k: final[c.name][k] for k in ("rollouts_per_state", "steps")}
-            bound, alpha, basis = cert.bound, 1.0 - cert.confidence, "rollouts"
+            bound, alpha, basis = cert.bound, min(1.0, charged[c.name]), "rollouts"
         entry = LibraryEntry(
             key=ref.key,
             room=ref.room,
