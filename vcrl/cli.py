@@ -460,28 +460,9 @@ def cmd_library(args) -> int:
         _console().print(table)
         return 0
     from vcrl.envs.layout import load_layout
-    from vcrl.envs.rooms import fingerprint_difference, local_model
+    from vcrl.transfer.sequence import reusable
 
-    layout = load_layout(args.layout)
-    rows = {}
-    for c in layout.subsystems:
-        ref = layout.room(c.name)
-        if ref is None:
-            rows[c.name] = {"reusable": False, "reason": "names no room"}
-            continue
-        found = library.get(ref.key)
-        if found is None:
-            rows[c.name] = {"reusable": False, "reason": f"{ref.key} is not in the library"}
-            continue
-        e, m = found, local_model(layout, c.name)
-        if m.fingerprint == e.fingerprint:
-            rows[c.name] = {"reusable": True, "bound": e.bound, "trained_in": e.trained_in, "basis": e.basis}
-        else:
-            why = fingerprint_difference(m.describe(), e.local_model)
-            rows[c.name] = {
-                "reusable": False,
-                "reason": f"the room's local dynamics differ from {e.trained_in}'s: {why}",
-            }
+    rows = reusable(library, load_layout(args.layout))
     if args.json:
         print_json(rows)
         return 0

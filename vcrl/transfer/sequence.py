@@ -115,6 +115,46 @@ def local_bound(backend, name: str, policy) -> tuple[float, float]:
     return float(value), float(optimal_subsystem_success(m.mdp, sub).infimum)
 
 
+def reusable(library: Library, layout) -> dict[str, dict]:
+    """Per subsystem of `layout`, whether the library has it with the same local fingerprint (`vcrl library
+    check`; `adopt` also requires the same trainer settings): {reusable, bound, basis, trained_in} or
+    {reusable: False, reason}."""
+    from vcrl.envs.rooms import local_model
+
+    rows: dict[str, dict] = {}
+    for c in layout.subsystems:
+        ref = layout.room(c.name)
+        entry = library.get(ref.key) if ref is not None else None
+        if ref is None or entry is None:
+            absent = "names no room" if ref is None else f"{ref.key} is not in the library"
+            rows[c.name] = {"reusable": False, "reason": absent}
+            continue
+        why = local_mismatch(entry, local_model(layout, c.name))
+        if why is None:
+            rows[c.name] = {
+                "reusable": True,
+                "bound": entry.bound,
+                "basis": entry.basis,
+                "trained_in": entry.trained_in,
+            }
+        else:
+            rows[c.name] = {"reusable": False, "reason": why}
+    return rows
+
+
+def local_mismatch(entry: LibraryEntry, local) -> str | None:
+    """Why a library entry's room dynamics are not those of `local` (a `LocalModel`), or None when they are."""
+    from vcrl.envs.rooms import fingerprint_difference
+
+    if entry.fingerprint == local.fingerprint:
+        return None
+    why = fingerprint_difference(local.describe(), entry.local_model)
+    return (
+        f"the room's local dynamics differ from {entry.trained_in}'s "
+        f"(fingerprint {local.fingerprint[:12]} here, {entry.fingerprint[:12]} there: {why})"
+    )
+
+
 def adopt(library: Library, backend, loop, state) -> tuple[dict[str, dict], dict[str, str], dict[str, Any]]:
     """Load every library subsystem that transfers to this labyrinth into `loop` and `state`, at no step.
 
@@ -139,14 +179,9 @@ def adopt(library: Library, backend, loop, state) -> tuple[dict[str, dict], dict
         if jsonio.dumps(entry.trainer) != jsonio.dumps(settings):
             refused[c.name] = f"{ref.key} was trained with other trainer settings ({entry.trained_in})"
             continue
-        if entry.fingerprint != local.fingerprint:
-            from vcrl.envs.rooms import fingerprint_difference
-
-            why = fingerprint_difference(local.describe(), entry.local_model)
-            refused[c.name] = (
-                f"{ref.key}: the room's local dynamics differ from {entry.trained_in}'s "
-                f"(fingerprint {local.fingerprint[:12]} here, {entry.fingerprint[:12]} there: {why})"
-            )
+        mismatch = local_mismatch(entry, local)
+        if mismatch is not None:
+            refused[c.name] = f"{ref.key}: {mismatch}"
             continue
         if statistical and entry.basis != "rollouts":
             refused[c.name] = f"{ref.key} has an exact library bound; a rollouts run certifies from rollouts only"
