@@ -5,17 +5,17 @@
 
 An entry is keyed by the subsystem's identity `room/entry-exit` and holds:
 the policy file and its sha256; the certified `bound` on the room's local
-success with its `basis` ("exact": exact on the local model for the
-policy's float64 table, so `alpha` is 0); the rollout `estimate`; the
-training `steps`; the `capability` bound (inf sigma* on the local model);
-or, basis "rollouts", the Clopper-Pearson bound of the run's *final*
-certification of that policy (its per-entry-state counts in `certificate`),
-never a working estimate, with `alpha` the shares of every attempt of that
-run that certified the subsystem (only the passing one is kept: a
-selection, which the union over attempts covers);
-where it was trained; the trainer settings; and the room's local
-`fingerprint` with the `local_model` description it hashes (so that a
-mismatch can be explained).  Every write is atomic: the policy file
+success, with its `basis` and `alpha`; the rollout `estimate`; the training
+`steps`; the `capability` bound (inf sigma* on the local model); where it
+was trained; the trainer settings; and the room's local `fingerprint` with
+the `local_model` description it hashes (so that a mismatch can be
+explained).  Basis "exact": the bound is exact on the local model for the
+policy's float64 table, and `alpha` is 0.  Basis "rollouts": the bound is
+the Clopper-Pearson bound of its run's *final* certification of that policy
+(per-entry-state counts in `certificate`), never a working estimate, and
+`alpha` is the sum of the shares of every attempt of that run that
+certified the subsystem (only the passing one is kept: a selection, which
+the union over attempts covers).  Every write is atomic: the policy file
 first, then the index, which is the commit point; a killed writer leaves
 the old index, and at worst an unreferenced policy file.
 

@@ -16,8 +16,8 @@ environment step.  With estimator exact it is re-verified exactly on the
 new labyrinth's model: that value, at least the library's local bound (the
 coupling of `vcrl.envs.rooms`; checked, and a violation stops the run), is
 the p_c the HLM plans with.  With estimator rollouts the library's final
-certification (per-state counts of the local model) is the p_c, and its
-alpha share is charged to the run (`LoopState.inherited`; the loop's
+certification (per-state counts of the local model) is the p_c, and the
+entry's alpha is charged to the run (`LoopState.inherited`; the loop's
 attempts share what is left).  A mismatch is printed with its reason and
 the subsystem starts untrained.  The HLM with these values is planned
 before any step (`planned_before_steps` in transfer.json); ICRL then trains
