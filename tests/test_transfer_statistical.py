@@ -95,21 +95,44 @@ def test_each_labyrinth_is_certified_and_the_last_one_from_library_certificates_
     assert "library" in summary["guarantee"] and "confidence 0.95" in summary["guarantee"]
 
 
+def charged_alpha(out: Path, record: dict) -> dict[str, float]:
+    """Per library key, recomputed from the runs' own attempt records: the shares (1 - confidence) of every
+    attempt of the run that certified the subsystem afresh and then passed with it."""
+    charged: dict[str, float] = {}
+    for row in record["labyrinths"]:
+        state = json.loads((out / row["run"] / "state.json").read_text())
+        attempts = [a for r in state["history"] for a in r["certifications"]]
+        for a in attempts:
+            if not a["passed"]:
+                continue
+            for n, d in a["subsystems"].items():
+                if "inherited" not in d:
+                    charged[n.replace(".", "/", 1)] = sum(
+                        1.0 - b["subsystems"][n]["confidence"]
+                        for b in attempts
+                        if n in b["subsystems"] and "inherited" not in b["subsystems"][n]
+                    )
+    return charged
+
+
 def test_the_alpha_ledger_of_every_run_stays_within_its_confidence(stat):
     """1 - confidence covers the library bounds a run may use and its own attempts."""
     seq, out, record = stat
-    lib = Library.open(out / "library")
+    charged = charged_alpha(out, record)
     for row in record["labyrinths"]:
         state = json.loads((out / row["run"] / "state.json").read_text())
         inherited = state["inherited"]
         assert set(inherited) == set(row["reused_available"])
-        for n, v in inherited.items():  # the alpha charged is the library entry's own
-            assert v["alpha"] == pytest.approx(lib.get(v["key"]).alpha, abs=0.0)
-        spent = sum(v["alpha"] for v in inherited.values()) + state["alpha_spent"]
+        for v in inherited.values():  # what the run is charged is what the earlier runs spent on that bound
+            assert v["alpha"] == pytest.approx(charged[v["key"]], abs=1e-15)
+        spent = sum(charged[v["key"]] for v in inherited.values()) + state["alpha_spent"]
         assert 0.0 < spent <= 0.05 + 1e-12, (row["labyrinth"], spent)
+        cert = json.loads((out / row["run"] / "summary.json").read_text())["certification"]
+        assert cert.get("alpha_inherited", 0.0) + cert["alpha_spent"] == pytest.approx(spent, abs=1e-12)
     # labyrinth 4 may use four library bounds: their alpha is charged although it spends none of its own
     four = json.loads((out / record["labyrinths"][3]["run"] / "state.json").read_text())
-    assert len(four["inherited"]) == 4 and sum(v["alpha"] for v in four["inherited"].values()) > 0.0
+    assert len(four["inherited"]) == 4 and four["alpha_spent"] == 0.0
+    assert sum(charged[v["key"]] for v in four["inherited"].values()) > 0.0
 
 
 def test_only_final_certifications_enter_the_library_each_with_its_counts_and_alpha(stat):
@@ -118,25 +141,19 @@ def test_only_final_certifications_enter_the_library_each_with_its_counts_and_al
     seq, out, record = stat
     lib = Library.open(out / "library")
     assert {e.basis for e in lib.entries.values()} == {"rollouts"}
-    passing, charged = {}, {}
+    passing = {}
     for row in record["labyrinths"]:
         state = json.loads((out / row["run"] / "state.json").read_text())
-        attempts = [a for r in state["history"] for a in r["certifications"]]
-        for a in attempts:
-            if a["passed"]:
-                for n, d in a["subsystems"].items():
-                    if "inherited" not in d:
-                        passing[n] = d
-                        charged[n] = sum(
-                            1.0 - b["subsystems"][n]["confidence"]
-                            for b in attempts
-                            if n in b["subsystems"] and "inherited" not in b["subsystems"][n]
-                        )
+        for r in state["history"]:
+            for a in r["certifications"]:
+                if a["passed"]:
+                    passing |= {n: d for n, d in a["subsystems"].items() if "inherited" not in d}
+    charged = charged_alpha(out, record)
     assert {n.replace(".", "/", 1) for n in passing} == set(lib.entries)
     for key, e in lib.entries.items():
         d = passing[key.replace("/", ".", 1)]
         assert e.certificate["successes"] == d["successes"] and e.certificate["trials"] == d["trials"]
-        assert e.alpha == pytest.approx(charged[key.replace("/", ".", 1)], abs=1e-15)
+        assert e.alpha == pytest.approx(charged[key], abs=1e-15)
         assert e.alpha >= 1.0 - d["confidence"] - 1e-15
         recomputed = min(cp_lower(k, t, d["confidence"]) for k, t in zip(d["successes"], d["trials"], strict=True))
         assert e.bound == pytest.approx(recomputed, abs=1e-12)
@@ -236,3 +253,13 @@ def test_subsystem_truths_match_vcrl_verify():
         table = greedy_optimal_table(m.mdp, m.exit, m.horizon)
         ours = subsystem_success(m.mdp, Subsystem(name, m.entry, m.exit, m.horizon), table).infimum
         assert greedy_truth(lab, name) == pytest.approx(ours, abs=1e-12)
+
+
+def test_the_report_says_what_inherited_certificates_rest_on(stat):
+    seq, out, record = stat
+    first, four = (out / record["labyrinths"][k]["run"] for k in (0, 3))
+    for run, expected in ((first, False), (four, True)):  # labyrinth 1 inherits nothing
+        rc, _, err = main_inprocess("report", run)
+        assert rc == 0, err
+        html = (run / "report.html").read_text()
+        assert ("marks inherited stand on their final certification in an earlier run" in html) is expected, run

@@ -50,18 +50,24 @@ def cache_dir() -> Path | None:
 
 def jax_defaults() -> dict[str, str]:
     """vcrl's JAX settings as environment variables, those the user has set left out: apply them with
-    `os.environ.update(jax_defaults())` before `import jax`."""
+    `os.environ.update(jax_defaults())` before `import jax`.  Once applied, later calls find them set and
+    return {} without looking at the disk."""
     out = {"JAX_PLATFORMS": "cpu"}
-    where = cache_dir()
-    if "JAX_COMPILATION_CACHE_DIR" not in os.environ and where is not None and importlib.util.find_spec("filelock"):
-        try:
-            where.mkdir(parents=True, exist_ok=True)
-        except OSError:  # an unwritable cache directory: run without the cache rather than fail
-            pass
-        else:  # without filelock (the eviction lock) there is no shared cache
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ and importlib.util.find_spec("filelock"):
+        where = cache_dir()  # None: turned off; without filelock (JAX's eviction lock) there is no shared cache
+        if where is not None and _writable(where):
             out["JAX_COMPILATION_CACHE_DIR"] = str(where)
             out["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(CACHE_MAX_BYTES)
             # JAX caches only compiles of at least 1 s by default; vcrl's policy tables and rollouts compile in
             # 0.1-1 s each, and a run has a dozen of them
             out["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(MIN_COMPILE_SECS)
     return {k: v for k, v in out.items() if k not in os.environ}
+
+
+def _writable(where: Path) -> bool:
+    """Make the directory; False when it cannot be made (then vcrl runs without the cache rather than fail)."""
+    try:
+        where.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return False
+    return True

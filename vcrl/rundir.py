@@ -378,7 +378,8 @@ _SUMMARY = _Fields(
         "guarantee": _text,
         "certification": _OrNull(
             _Fields(
-                {"attempts": _COUNT, "alpha": _CONFIDENCE, "alpha_spent": _UNIT, "steps": _COUNT, "margin": _NUMBER}
+                {"attempts": _COUNT, "alpha": _CONFIDENCE, "alpha_spent": _UNIT, "steps": _COUNT, "margin": _NUMBER},
+                {"alpha_inherited": _UNIT},
             )
         ),
         "self_check": _OrNull(_SELF_CHECK),

@@ -272,15 +272,10 @@ class LocalPPOTrainer(JaxPPOTrainer):
     """
 
     def __init__(self, layout: Layout, mdp: TabularMDP, ppo: dict):
-        from vcrl.envs.rooms import local_model
+        from vcrl.envs.rooms import local_models
 
         self.layout, self.mdp, self.ppo = layout, mdp, dict(ppo)
-        missing = [c.name for c in layout.subsystems if layout.room(c.name) is None]
-        if missing:
-            raise ValueError(
-                f"observation local needs a rooms labyrinth (vcrl.envs.rooms): subsystem {missing[0]} names no room"
-            )
-        self.local = {c.name: local_model(layout, c.name) for c in layout.subsystems}
+        self.local = local_models(layout)
         sizes = {m.mdp.n_states for m in self.local.values()}
         if len(sizes) != 1:
             raise ValueError("observation local needs every room of the labyrinth to have one size")
@@ -338,15 +333,10 @@ class LocalOracleTrainer(OracleTrainer):
     certificates can be exercised, and their coverage measured, with a policy whose exact success is known."""
 
     def __init__(self, layout: Layout, mdp: TabularMDP, spec: Spec):
-        from vcrl.envs.rooms import local_model
+        from vcrl.envs.rooms import local_models
 
         super().__init__(mdp, spec)
-        missing = [c.name for c in layout.subsystems if layout.room(c.name) is None]
-        if missing:
-            raise ValueError(
-                f"observation local needs a rooms labyrinth (vcrl.envs.rooms): subsystem {missing[0]} names no room"
-            )
-        self.local = {c.name: local_model(layout, c.name) for c in layout.subsystems}
+        self.local = local_models(layout)
         self.features = {n: m.features(mdp.states) for n, m in self.local.items()}
 
     def train(

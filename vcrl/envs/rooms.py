@@ -241,6 +241,88 @@ def _room_point(value: Any, placed: Mapping[str, Room], what: str, where: str) -
     return room, point
 
 
+def _connect(
+    connect: Any, rooms: Mapping[str, Room], origin: Mapping[str, tuple[int, int]], grid: list[list[str]], where: str
+) -> dict[str, set[str]]:
+    """Open every connected door on `grid` (each pair one cell of a shared wall); the open doors per room."""
+    opened: dict[str, set[str]] = {n: set() for n in rooms}
+    connections = connect or []
+    if not isinstance(connections, list):
+        raise LayoutError(f"{where}'connect' must be a list of pairs [ROOM.DOOR, ROOM.DOOR]")
+    for k, pair in enumerate(connections):
+        if not isinstance(pair, list) or len(pair) != 2 or not all(isinstance(d, str) for d in pair):
+            raise LayoutError(f"{where}connect #{k} must be a pair [ROOM.DOOR, ROOM.DOOR], got {pair!r}")
+        cells = []
+        for d in pair:
+            if d.count(".") != 1 or d.split(".")[0] not in rooms:
+                raise LayoutError(f"{where}connect #{k}: {d!r} is not ROOM.DOOR of a placed room")
+            rn, dn = d.split(".")
+            dc = rooms[rn].door(dn)
+            if dc is None:
+                raise LayoutError(f"{where}connect #{k}: room {rn} has no door {dn!r}")
+            if dn in opened[rn]:
+                raise LayoutError(f"{where}connect #{k}: door {d} is connected twice")
+            cells.append((origin[rn][0] + dc[0], origin[rn][1] + dc[1]))
+        if cells[0] != cells[1]:
+            raise LayoutError(
+                f"{where}connect #{k}: doors {pair[0]} at {list(cells[0])} and {pair[1]} at {list(cells[1])} "
+                "do not meet (they must be one cell of the wall two neighbouring rooms share)"
+            )
+        if pair[0].split(".")[0] == pair[1].split(".")[0]:
+            raise LayoutError(f"{where}connect #{k}: a door must connect two different rooms")
+        for d in pair:
+            rn, dn = d.split(".")
+            opened[rn].add(dn)
+        x, y = cells[0]
+        grid[y][x] = "D"
+    return opened
+
+
+def _subsystems(
+    rooms: Mapping[str, Room],
+    origin: Mapping[str, tuple[int, int]],
+    opened: Mapping[str, set[str]],
+    start: tuple[str, str, tuple[int, int, int]],
+    goal_at: tuple[str, str, tuple[int, int]],
+) -> list[dict]:
+    """The layout's subsystems: each room subsystem whose entry is an open door or the start point and whose
+    exit is an open door or the goal point, as layout-file rows with their room references."""
+    s_room, s_point, initial = start
+    g_room, g_point, goal = goal_at
+    subs: list[dict] = []
+    for n, room in rooms.items():
+        ox, oy = origin[n]
+        ends = {d: "door" for d in opened[n]}
+        if n == s_room:
+            ends[s_point] = "start"
+        if n == g_room:
+            ends[g_point] = "goal"
+        for entry, exit_, horizon in room.subsystems:
+            if ends.get(entry) not in ("door", "start") or ends.get(exit_) not in ("door", "goal"):
+                continue
+            if ends[entry] == "door":
+                ex, ey = room.door(entry)  # type: ignore[misc]
+                entry_states = [[ox + ex, oy + ey, inward((ex, ey), room.size)]]
+            else:
+                entry_states = [list(initial)]
+            if ends[exit_] == "door":
+                xx, xy = room.door(exit_)  # type: ignore[misc]
+                exit_states = [[ox + xx, oy + xy, (inward((xx, xy), room.size) + 2) % 4]]
+            else:
+                exit_states = [[goal[0], goal[1]]]
+            ref = RoomRef(n, entry, exit_, (ox, oy), room.size, room.doors)
+            subs.append(
+                {
+                    "name": f"{n}.{entry}-{exit_}",
+                    "entry": entry_states,
+                    "exit": exit_states,
+                    "horizon": horizon,
+                    "room": ref.to_dict(),
+                }
+            )
+    return subs
+
+
 def labyrinth_from_dict(data: Any, source: str = "", base: str | Path = ".") -> Layout:
     """Build the full layout of a rooms labyrinth (room files are read from `rooms`, relative to `base`)."""
     where = f"{source}: " if source else ""
@@ -293,36 +375,7 @@ def labyrinth_from_dict(data: Any, source: str = "", base: str | Path = ".") -> 
             for x, c in enumerate(row):
                 if c in ".L":
                     grid[oy + y][ox + x] = c
-    opened: dict[str, set[str]] = {n: set() for n in rooms}
-    connections = data.get("connect") or []
-    if not isinstance(connections, list):
-        raise LayoutError(f"{where}'connect' must be a list of pairs [ROOM.DOOR, ROOM.DOOR]")
-    for k, pair in enumerate(connections):
-        if not isinstance(pair, list) or len(pair) != 2 or not all(isinstance(d, str) for d in pair):
-            raise LayoutError(f"{where}connect #{k} must be a pair [ROOM.DOOR, ROOM.DOOR], got {pair!r}")
-        cells = []
-        for d in pair:
-            if d.count(".") != 1 or d.split(".")[0] not in rooms:
-                raise LayoutError(f"{where}connect #{k}: {d!r} is not ROOM.DOOR of a placed room")
-            rn, dn = d.split(".")
-            dc = rooms[rn].door(dn)
-            if dc is None:
-                raise LayoutError(f"{where}connect #{k}: room {rn} has no door {dn!r}")
-            if dn in opened[rn]:
-                raise LayoutError(f"{where}connect #{k}: door {d} is connected twice")
-            cells.append((origin[rn][0] + dc[0], origin[rn][1] + dc[1]))
-        if cells[0] != cells[1]:
-            raise LayoutError(
-                f"{where}connect #{k}: doors {pair[0]} at {list(cells[0])} and {pair[1]} at {list(cells[1])} "
-                "do not meet (they must be one cell of the wall two neighbouring rooms share)"
-            )
-        if pair[0].split(".")[0] == pair[1].split(".")[0]:
-            raise LayoutError(f"{where}connect #{k}: a door must connect two different rooms")
-        for d in pair:
-            rn, dn = d.split(".")
-            opened[rn].add(dn)
-        x, y = cells[0]
-        grid[y][x] = "D"
+    opened = _connect(data.get("connect"), rooms, origin, grid, where)
     s_room, s_point = _room_point(data["start"], rooms, "start", where)
     g_room, g_point = _room_point(data["goal"], rooms, "goal", where)
     sx, sy, sd = rooms[s_room].point(s_point)  # type: ignore[misc]
@@ -335,37 +388,7 @@ def labyrinth_from_dict(data: Any, source: str = "", base: str | Path = ".") -> 
     if goal == initial[:2]:
         raise LayoutError(f"{where}the start and the goal are one cell")
     grid[goal[1]][goal[0]] = "G"
-    subs: list[dict] = []
-    for n, room in rooms.items():
-        ox, oy = origin[n]
-        ends = {d: "door" for d in opened[n]}
-        if n == s_room:
-            ends[s_point] = "start"
-        if n == g_room:
-            ends[g_point] = "goal"
-        for entry, exit_, horizon in room.subsystems:
-            if ends.get(entry) not in ("door", "start") or ends.get(exit_) not in ("door", "goal"):
-                continue
-            if ends[entry] == "door":
-                ex, ey = room.door(entry)  # type: ignore[misc]
-                entry_states = [[ox + ex, oy + ey, inward((ex, ey), room.size)]]
-            else:
-                entry_states = [list(initial)]
-            if ends[exit_] == "door":
-                xx, xy = room.door(exit_)  # type: ignore[misc]
-                exit_states = [[ox + xx, oy + xy, (inward((xx, xy), room.size) + 2) % 4]]
-            else:
-                exit_states = [[goal[0], goal[1]]]
-            ref = RoomRef(n, entry, exit_, (ox, oy), room.size, room.doors)
-            subs.append(
-                {
-                    "name": f"{n}.{entry}-{exit_}",
-                    "entry": entry_states,
-                    "exit": exit_states,
-                    "horizon": horizon,
-                    "room": ref.to_dict(),
-                }
-            )
+    subs = _subsystems(rooms, origin, opened, (s_room, s_point, initial), (g_room, g_point, goal))
     if not subs:
         raise LayoutError(f"{where}no room subsystem has both its entry and its exit open")
     flat = {
@@ -496,6 +519,16 @@ def local_model(layout: Layout, name: str) -> LocalModel:
     if any(cells[x, y] != FLOOR for x, y, _ in ends[0] | ends[1]):
         raise LayoutError(f"{layout._where}subsystem '{name}': its entry or exit is not a floor cell of its room")
     return LocalModel(ref, cells, mdp, *ends, int(c.horizon or 0), layout.slip, layout.convention)
+
+
+def local_models(layout: Layout) -> dict[str, LocalModel]:
+    """Every subsystem's local model (LayoutError, a ValueError, when one of them names no room)."""
+    missing = [c.name for c in layout.subsystems if layout.room(c.name) is None]
+    if missing:
+        raise LayoutError(
+            f"observation local needs a rooms labyrinth (vcrl.envs.rooms): subsystem {missing[0]} names no room"
+        )
+    return {c.name: local_model(layout, c.name) for c in layout.subsystems}
 
 
 def _to_local(ref: RoomRef, state: tuple[int, int, int]) -> tuple[int, int, int] | None:

@@ -214,7 +214,7 @@ class ICRL:
         j = state.attempts + 1
         finite = Capability.FINITE_ENTRY in be.capabilities
         # library bounds (task transfer) keep their own alpha, charged to this run: its attempts share the rest
-        inherited = {n: state.inherits(n) for n in route if state.inherits(n) is not None}
+        inherited = {n: v for n in route if (v := state.inherits(n)) is not None}
         assert finite or not state.inherited, "library bounds are per entry state (finite entry sets only)"
         fresh = [n for n in route if n not in inherited]
         alpha_j = attempt_alpha(cfg.alpha - state.alpha_inherited, j) if fresh or not finite else 0.0
@@ -235,28 +235,19 @@ class ICRL:
             lib = inherited.get(name)
             if lib is not None:  # the library's final certification of this very policy: no rollouts drawn here
                 entry = dict(lib["certificate"]) | {"steps": 0, "inherited": lib["key"], "alpha": lib["alpha"]}
-                rec = state.subsystems[name]
-                if self.exact is not None:
-                    assert rec.exact is not None
-                    entry["exact"] = rec.exact
-                    entry["violated"] = bool(entry["bound"] > rec.exact + 1e-12)
-                    state.self_check["bounds"] += 1
-                    state.self_check["violations"] += int(entry["violated"])
-                subs[name] = entry
-                continue
-            per_state = rollouts_to_certify(requirements[name], cfg.certify_margin, share, power)
-            seed = derive_seed(cfg.seed, j, self.spec.names.index(name), _CERTIFY)
-            est = be.estimate(name, self.policies.get(name), per_state * len(c.entry), 1.0 - share, seed)
-            steps += est.steps
-            cert = SubsystemCertificate(est.successes, est.trials, 1.0 - share, requirements[name])
-            entry = cert.to_dict() | {"rollouts_per_state": per_state, "steps": est.steps}
+            else:
+                per_state = rollouts_to_certify(requirements[name], cfg.certify_margin, share, power)
+                seed = derive_seed(cfg.seed, j, self.spec.names.index(name), _CERTIFY)
+                est = be.estimate(name, self.policies.get(name), per_state * len(c.entry), 1.0 - share, seed)
+                steps += est.steps
+                cert = SubsystemCertificate(est.successes, est.trials, 1.0 - share, requirements[name])
+                entry = cert.to_dict() | {"rollouts_per_state": per_state, "steps": est.steps}
             rec = state.subsystems[name]
             if self.exact is not None:  # a free self-check: the bound against the exact value
-                # route subsystems have been trained (their working values are > 0), hence estimated exactly
+                # route subsystems have been trained or inherited (working values > 0), hence estimated exactly
                 assert rec.exact is not None
-                exact = rec.exact
-                entry["exact"] = exact
-                entry["violated"] = bool(cert.bound > exact + 1e-12)
+                entry["exact"] = rec.exact
+                entry["violated"] = bool(entry["bound"] > rec.exact + 1e-12)
                 state.self_check["bounds"] += 1
                 state.self_check["violations"] += int(entry["violated"])
             subs[name] = entry

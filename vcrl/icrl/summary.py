@@ -91,6 +91,7 @@ def summary(
                 "attempts": state.attempts,
                 "alpha": config.alpha,
                 "alpha_spent": state.alpha_spent,
+                **({"alpha_inherited": state.alpha_inherited} if state.inherited else {}),
                 "steps": state.certification_steps,
                 "margin": config.certify_margin,
             }

@@ -57,7 +57,7 @@ def _fmt(x) -> str:
     return "-" if x is None else f"{x:.4f}" if isinstance(x, float) else str(x)
 
 
-def _explain(statistical: bool, confidence: float) -> str:
+def _explain(statistical: bool, confidence: float, inherited: bool = False) -> str:
     """What the guaranteed success of this run is, honestly (exact, or with a stated confidence)."""
     if not statistical:
         return (
@@ -70,6 +70,13 @@ def _explain(statistical: bool, confidence: float) -> str:
         f"bounds, alpha spent across attempts): it holds with confidence {confidence:g}. Working values "
         "(rollout means minus the certification margin) decide what to train and are not certificates; the "
         "guaranteed curve is 0 until an attempt passes."
+        + (
+            " Subsystems an attempt marks inherited stand on their final certification in an earlier run of a "
+            "transfer sequence (a bound on the room's local success, which the labyrinth's success is at least); "
+            "their alpha is charged to this run's confidence, and the attempts share the rest."
+            if inherited
+            else ""
+        )
     )
 
 
@@ -97,6 +104,7 @@ def write_report(run_dir: str | Path) -> Path:
             raise RunDirError(
                 f"{run / 'config.yaml'}: its layout does not load: {' '.join(str(exc).split())}"
             ) from None
+    inherited = any("inherited" in d for h in history for a in h["certifications"] for d in a["subsystems"].values())
     figs = []
     if history:
         figs += [
@@ -179,7 +187,7 @@ def write_report(run_dir: str | Path) -> Path:
 table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}
 th{{background:#f3f3f3}}td:first-child{{text-align:left}}img{{max-width:100%}}</style></head><body>
 <h1>ICRL on {html.escape(config["layout"]["name"])}: {html.escape(status)}</h1>
-<p>{html.escape(_explain(statistical, config["loop"]["confidence"]))} The predicted success uses point estimates, as the paper does.</p>
+<p>{html.escape(_explain(statistical, config["loop"]["confidence"], inherited))} The predicted success uses point estimates, as the paper does.</p>
 <h2>The run</h2>{numbers}
 <h2>Task success over training (Figure 4, left)</h2>{_img(figs[0] if figs else None)}
 <h2>Training schedule (Figure 4, right)</h2>{_img(figs[1] if len(figs) > 1 else None)}

@@ -446,7 +446,7 @@ def run_transfer(
             state, backend = resumed_state, loop.backend
         state = loop.run(state)
         summary = experiment.finish(loop, state, rundir)
-        adopted = {n: v["steps"] for n, v in row["reused_available"].items()}
+        adopted = {n: v["steps"] for n, v in state.inherited.items()}  # the checkpoint's record of what was reused
         added = update_library(library, backend, loop, state, label, k, adopted)
         last = state.history[-1]
         route = list(summary["path"])
@@ -465,8 +465,7 @@ def run_transfer(
                 "wall_time_s": state.elapsed_s,
                 "library_added": added,
                 "trained_in": {
-                    n: (row["reused_available"][n]["trained_in"] if n in adopted and n not in trained else label)
-                    for n in route
+                    n: (state.inherited[n]["trained_in"] if n in adopted and n not in trained else label) for n in route
                 },
             }
         )
