@@ -253,6 +253,31 @@ def block_startup() -> str:
     )
 
 
+def block_ball() -> str:
+    """ICRL on the continuous labyrinth over seeds, from ball-icrl.md (and the training paths, ball-paths.md)."""
+    text = (RESULTS / "ball-icrl.md").read_text()
+    rows = md_tables(RESULTS / "ball-icrl.md")[0]
+    cpu = re.search(r"; (.+?), 2 cores", text)
+    ok = re.search(r"\*\*Satisfied: (\d+/\d+)\.\*\*", text)
+    lines = [
+        f"`benchmarks/results/ball-icrl.md` ({cpu.group(1) if cpu else 'the benchmark machine'}, 2 cores, "
+        f"compilation cache off): satisfied on {ok.group(1) if ok else '?'} seeds.",
+        "",
+        "| seed | status | training steps | end to end (certificate) | HLM bound (conditional) | empirical | wall (s) |",
+        "|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    lines += [
+        f"| {r['seed']} | {r['status']} | {r['training steps']} | {r['end to end']} ({r['e2e counts']}) | "
+        f"{r['HLM (cond.)']} | {r['empirical']} | {r['wall (s)']} |"
+        for r in rows
+    ]
+    paths = RESULTS / "ball-paths.md"
+    if paths.exists():
+        lines += ["", "Training paths, side by side (`benchmarks/results/ball-paths.md`):", ""]
+        lines += [ln for ln in paths.read_text().splitlines() if ln.startswith("|")][:12]
+    return "\n".join(lines) + "\n"
+
+
 def block_sb3() -> str:
     """SB3's PPO beside vcrl's JAX PPO on the labyrinth, from sb3-icrl.md."""
     per_run, medians = md_tables(RESULTS / "sb3-icrl.md")[:2]
@@ -393,6 +418,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "transfer-coverage": block_transfer_coverage,
     "startup": block_startup,
     "sb3": block_sb3,
+    "ball": block_ball,
     "commands": block_commands,
 }
 

@@ -304,7 +304,8 @@ def cmd_baseline(args) -> int:
     console = _console(stderr=True)
 
     def on_event(ev):
-        console.print(f"monolithic PPO: {ev['steps']:>11,} steps, exact task success {ev['success']:.4f}")
+        what = "exact task success" if ev.get("exact", True) else "task success estimate"
+        console.print(f"monolithic PPO: {ev['steps']:>11,} steps, {what} {ev['success']:.4f}")
 
     out = experiment.monolithic(
         args.layout, experiment.load_config(args.config), args.seed, args.max_steps, args.delta, on_event
@@ -312,9 +313,15 @@ def cmd_baseline(args) -> int:
     if args.json:
         print_json(out)
     else:
+        success = (
+            f"exact success {out['exact_success']:.4f}"
+            if out["exact_success"] is not None
+            else f"success >= {out['guaranteed_success']:.4f} with confidence {out['confidence']:g} "
+            f"(estimate {out['estimate']:.4f} from {out['rollouts']} fresh MuJoCo rollouts)"
+        )
         _console().print(
             f"monolithic PPO on {args.layout}: {out['status']} after {out['total_steps']:,} steps, "
-            f"exact success {out['exact_success']:.4f} (required {1 - out['delta']:.4f}), {out['wall_time_s']:.1f} s"
+            f"{success} (required {1 - out['delta']:.4f}), {out['wall_time_s']:.1f} s"
         )
     return 0
 

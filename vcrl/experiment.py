@@ -85,9 +85,13 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         preset, (layout, defaults) = str(layout), PRESETS[str(layout)]
         user = {**defaults, **user, **{k: {**v, **user.get(k, {})} for k, v in defaults.items()}}
     try:  # unreadable or binary files are load_layout's to report
-        text = resolve_layout_path(layout).read_text() if Path(layout).is_file() else None
+        text = resolve_layout_path(layout).read_text() if resolve_layout_path(layout).is_file() else None
     except (OSError, UnicodeDecodeError):
         text = None
+    from vcrl.envs.ball import is_ball_text
+
+    if text is not None and is_ball_text(text):  # the continuous labyrinth: a ball file
+        return _resolve_ball(layout, user, seed, delta, trainer, preset)
     system = None
     if text is not None and is_system_text(text):  # a third-party environment described by a system file
         system = load_system(layout)
@@ -219,6 +223,71 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
     }
 
 
+def _versions(packages) -> dict[str, str | None]:
+    out: dict[str, str | None] = {}
+    for pkg in packages:
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def _resolve_ball(layout: str, user: dict, seed: int | None, delta: float | None, trainer, preset) -> dict:
+    """The resolved configuration of a continuous-labyrinth run: JAX PPO on MuJoCo, certified by rollouts."""
+    from vcrl.envs.ball import ball_text, load_ball
+    from vcrl.learn.ppo import PPOConfig
+
+    lab = load_ball(layout)
+    defaults = yamlio.load((Path(__file__).parent / "data" / "ball-defaults.yaml").read_text())
+    trainer = trainer or user.get("trainer", "ppo")
+    if trainer != "ppo":
+        raise ConfigError(
+            f"the continuous labyrinth trains with vcrl's JAX PPO on MuJoCo (trainer ppo), not {trainer}; "
+            "benchmarks/bench_ball_paths.py measures the other training paths"
+        )
+    for sec in ("sb3",):
+        if user.get(sec) is not None:
+            raise ConfigError(f"the {sec} section needs an sb3 trainer; the continuous labyrinth trains with ppo")
+    env = {k: v for k, v in (user.get("env") or {}).items() if v is not None}
+    if env.get("observation", "state") != "state" or set(env) - {"observation"}:
+        raise ConfigError(
+            "the continuous labyrinth's policies observe the ball's state (position, target, velocity): "
+            "env observation must be state"
+        )
+    loop = {**defaults["loop"], **dict(user.get("loop") or {})}
+    if seed is not None:
+        loop["seed"] = seed
+    if delta is not None:
+        loop["delta"] = delta
+    try:
+        icrl = ICRLConfig.from_dict(loop)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"invalid loop parameter: {exc}") from None
+    if icrl.estimator != "rollouts":
+        raise ConfigError("the continuous labyrinth has no tabular model: estimator must be rollouts")
+    try:
+        ppo = from_mapping(PPOConfig, {**defaults["ppo"], **dict(user.get("ppo") or {})}, "ppo parameters")
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"invalid ppo parameter: {exc}") from None
+    if ppo.network != "mlp":
+        raise ConfigError("the continuous labyrinth's policies are MLPs: ppo network must be mlp")
+    pkgs = ("numpy", "scipy", "jax", "jaxlib", "flax", "optax", "mujoco", "mujoco-core", "gymnasium", "pyscipopt")
+    return {
+        "vcrl_version": __version__,
+        "python": platform.python_version(),
+        "versions": _versions(pkgs),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "preset": preset,
+        "layout": {"name": lab.name, "source": lab.source, "text": ball_text(lab), "kind": "ball"},
+        "trainer": trainer,
+        "env": {"observation": "state"},
+        "ppo": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(ppo).items()},
+        "loop": asdict(icrl)
+        | {"delta": icrl.delta if icrl.delta is not None else lab.layout.delta, "budget": icrl.total_budget},
+    }
+
+
 def build(config: dict):
     """Backend and loop configuration from a resolved configuration."""
     from vcrl.backends import LabyrinthBackend
@@ -226,6 +295,12 @@ def build(config: dict):
 
     ppo = dict(config["ppo"])
     ppo["hidden"] = tuple(ppo["hidden"])
+    if config["layout"].get("kind") == "ball":
+        from vcrl.backends.ball import BallBackend
+        from vcrl.envs.ball import ball_from_text
+
+        lab = ball_from_text(config["layout"]["text"], config["layout"]["source"])
+        return BallBackend(lab, ppo), ICRLConfig(**config["loop"])
     if config["layout"].get("kind") == "system":
         from vcrl.backends.tabular import tabular_backend
         from vcrl.envs.system import system_from_text
@@ -265,6 +340,10 @@ def described_spec(config: dict):
     from vcrl.envs.layout import layout_from_dict
 
     text, source = config["layout"]["text"], config["layout"]["source"]
+    if config["layout"].get("kind") == "ball":
+        from vcrl.envs.ball import ball_from_text
+
+        return ball_from_text(text, source).spec()
     if config["layout"].get("kind") == "system":
         from vcrl.envs.system import system_from_text
 
@@ -318,10 +397,24 @@ def loop_state(rundir: RunDir) -> LoopState | None:
         raise RunDirError(f"{rundir.path / 'state.json'} is not a valid checkpoint ({type(exc).__name__})") from None
 
 
+#: Composite episodes of a continuous-labyrinth run recorded for its report (trajectories.json)
+TRAJECTORIES = 24
+
+
 def finish(loop: ICRL, state: LoopState, rundir: RunDir) -> dict:
     exact = Capability.EXACT in loop.backend.capabilities
     policy = loop.backend.policy  # the certified policy: its trainer and kind
     out = stamp(summary(state, loop.config, loop.spec, loop.delta, exact, policy=policy))
+    from vcrl.backends.ball import BallBackend
+
+    if isinstance(loop.backend, BallBackend):  # the report draws the final composite's trajectories on the map
+        from vcrl.icrl.loop import derive_seed, planned
+
+        hlm, plan = planned(loop.spec, state)
+        episodes = loop.backend.trajectories(
+            hlm, plan.policy, loop.policies, TRAJECTORIES, derive_seed(loop.config.seed, 0, 3)
+        )
+        rundir.write_json("trajectories.json", {"route": list(plan.path), "episodes": episodes})
     rundir.write_json("summary.json", out)
     return out
 
@@ -448,6 +541,8 @@ def monolithic(layout: str, user: dict, seed: int, max_steps: int, delta: float 
 
     t0 = time.perf_counter()
     config = resolve(layout, user, seed, delta)
+    if config["layout"].get("kind") == "ball":
+        return _monolithic_ball(config, seed, max_steps, on_event, t0)
     lay = load_layout(PRESETS[layout][0] if config.get("preset") else layout)
     ppo = dict(config["ppo"])
     ppo["hidden"] = tuple(ppo["hidden"])
@@ -484,5 +579,57 @@ def monolithic(layout: str, user: dict, seed: int, max_steps: int, delta: float 
         "guaranteed_success": success,
         "confidence": None,
         "task_horizon": lay.task_horizon,
+        "curve": curve,
+    }
+
+
+#: The monolithic ball policy is looked at every MONOLITHIC_EVERY training steps with MONOLITHIC_LOOK rollouts
+#: (to decide when to stop; an untrained policy's episodes last all 2000 decisions), and bounded at the end
+#: with MONOLITHIC_FINAL fresh rollouts
+MONOLITHIC_EVERY, MONOLITHIC_LOOK, MONOLITHIC_FINAL = 500_000, 100, 1000
+
+
+def _monolithic_ball(config: dict, seed: int, max_steps: int, on_event, t0: float) -> dict:
+    """The monolithic baseline on the continuous labyrinth: one JAX PPO policy from the start disc to the goal
+    (T = task_horizon decisions), the same PPO settings and reward as the subsystems.
+
+    Every MONOLITHIC_EVERY steps, MuJoCo rollouts decide whether to stop (a point estimate); the reported
+    bound comes from fresh rollouts of the final policy, so the stopping looks do not touch it."""
+    from dataclasses import replace
+
+    from vcrl.backends.ball import BallBackend
+    from vcrl.envs.ball import BallSubsystem, ball_from_text
+
+    lab = ball_from_text(config["layout"]["text"], config["layout"]["source"])
+    task = replace(lab, subsystems=(BallSubsystem("task", lab.start, lab.goal, lab.task_horizon),))
+    ppo = dict(config["ppo"])
+    ppo["hidden"] = tuple(ppo["hidden"])
+    backend = BallBackend(task, ppo)
+    d = config["loop"]["delta"]
+    conf = config["loop"]["confidence"]
+    chunk = max(config["loop"]["n_train"], MONOLITHIC_EVERY)
+    state: Any = None
+    mean, curve = 0.0, list[tuple[int, float]]()
+    while backend.steps(state) < max_steps:
+        state = backend.train("task", state, min(chunk, max_steps - backend.steps(state)), seed)
+        mean = backend.estimate("task", state, MONOLITHIC_LOOK, conf, seed + len(curve) + 1).mean
+        curve.append((backend.steps(state), mean))
+        if on_event:
+            on_event({"event": "monolithic", "steps": backend.steps(state), "success": mean, "exact": False})
+        if mean >= 1 - d:
+            break
+    final = backend.estimate("task", state, MONOLITHIC_FINAL, conf, seed + 10**6)
+    return {
+        "status": "satisfied" if final.lower_bound >= 1 - d else "budget_exhausted",
+        "seed": seed,
+        "total_steps": backend.steps(state),
+        "wall_time_s": time.perf_counter() - t0,
+        "delta": d,
+        "exact_success": None,
+        "guaranteed_success": final.lower_bound,
+        "confidence": conf,
+        "estimate": final.mean,
+        "rollouts": final.rollouts,
+        "task_horizon": lab.task_horizon,
         "curve": curve,
     }

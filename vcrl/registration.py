@@ -21,15 +21,16 @@ import sys
 
 ENV_IDS = ("vcrl/Labyrinth-v0", "Labyrinth-v0")
 ENTRY_POINT = "vcrl.envs.minigrid_env:LabyrinthEnv"
+ENTRY_POINTS = {"vcrl/BallLabyrinth-v0": "vcrl.envs.ball_gym:BallLabyrinthEnv"}  # ids with another entry point
 
 
 def register_envs() -> None:
     """Register every id in `ENV_IDS` with Gymnasium's registry (idempotent)."""
     import gymnasium
 
-    for env_id in ENV_IDS:
+    for env_id in ENV_IDS + tuple(ENTRY_POINTS):
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point=ENTRY_POINT)
+            gymnasium.register(id=env_id, entry_point=ENTRY_POINTS.get(env_id, ENTRY_POINT))
 
 
 class _RegisterAfterImport(importlib.abc.MetaPathFinder):

@@ -402,10 +402,12 @@ _CONFIG = _Fields(
         "versions": _Mapping(_OrNull(_string)),
         "created": _string,
         "preset": _OrNull(_string),
-        "layout": _Fields({"name": _string, "source": _string, "text": _text}, {"kind": _one_of("layout", "system")}),
+        "layout": _Fields(
+            {"name": _string, "source": _string, "text": _text}, {"kind": _one_of("layout", "system", "ball")}
+        ),
         "trainer": _trainer_name,
         "env": _Fields(
-            {"observation": _one_of("index", "xyd", "pixels", "local")},
+            {"observation": _one_of("index", "xyd", "pixels", "local", "state")},
             {"pixels": _Fields({}, {"tile_size": _POSITIVE, "view_size": _POSITIVE, "see_through_walls": _boolean})},
         ),
         "ppo": _Mapping(),  # every PPOConfig field: checked where the run is rebuilt (vcrl.experiment.build)
@@ -466,6 +468,8 @@ def _layout_names(config: dict, where: Path) -> list[str]:
         data = yamlio.load(layout["text"])
     except (yaml.YAMLError, ValueError, TypeError, RecursionError):
         data = None
+    if layout.get("kind") == "ball" and isinstance(data, dict) and isinstance(data.get("layout"), dict):
+        data = {**data["layout"], "name": data.get("name")}  # a ball file's subsystems are its layout's
     subs = data.get("subsystems") if isinstance(data, dict) else None
     system = layout.get("kind") == "system"  # unnamed subsystems of a system file are c0, c1, ...
     if not isinstance(subs, list) or not subs or not all(isinstance(s, dict) and (system or "name" in s) for s in subs):

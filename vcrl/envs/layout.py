@@ -58,7 +58,7 @@ FLOOR, WALL, LAVA = 0, 1, 2
 MAP_CHARS = {"#": "wall", ".": "floor", "D": "door", "L": "lava", "S": "start", "G": "goal"}
 DIRECTIONS = {"east": 0, "south": 1, "west": 2, "north": 3}
 SLIP_CONVENTIONS = ("paper", "uniform")
-BUILTIN_LAYOUTS = {"labyrinth": "labyrinth.yaml"}
+BUILTIN_LAYOUTS = {"labyrinth": "labyrinth.yaml", "labyrinth-continuous": "labyrinth-continuous.yaml"}
 LAYOUT_DIR = Path(__file__).parent / "layouts"
 
 _TOP_FIELDS = {
@@ -603,6 +603,11 @@ def load_layout(name_or_path: str | Path | Layout) -> Layout:
         data = yamlio.load(text)
     except yaml.YAMLError as exc:
         raise LayoutError(f"{source}: not valid YAML at {yamlio.describe(exc)}") from None
+    if isinstance(data, Mapping) and "layout" in data and "map" not in data:  # a ball file (vcrl.envs.ball)
+        raise LayoutError(
+            f"{source} is a continuous labyrinth (a ball file): `vcrl run` and `vcrl baseline monolithic` take it; "
+            f"commands on grids take its layout ({data['layout'] if isinstance(data['layout'], str) else 'inline'})"
+        )
     if isinstance(data, Mapping) and "place" in data:  # a rooms labyrinth: rooms placed on a grid
         from vcrl.envs.rooms import labyrinth_from_dict
 

@@ -95,8 +95,14 @@ def write_report(run_dir: str | Path) -> Path:
     # the figures of an unfinished run say so; its route is the one planned last
     running = None if summary.get("status") else status
     route = summary.get("path", []) if summary else (history[-1]["planned_route"] if history else [])
+    ball = config["layout"].get("kind") == "ball"
     if config["layout"].get("kind") == "system":  # a system file has no map: colours by the records' order
         names = list(history[-1]["subsystems"]) if history else []
+    elif ball:  # the continuous labyrinth: colours by its layout's subsystem order
+        from vcrl.envs.ball import ball_from_text
+
+        lab = ball_from_text(config["layout"]["text"], config["layout"]["source"])
+        names = list(lab.names)
     else:  # colours by the layout's subsystem order, the same in every figure
         try:
             names = list(config_layout(config).names)
@@ -111,8 +117,15 @@ def write_report(run_dir: str | Path) -> Path:
             plot_success(history, delta, plots, names=names, status=running, statistical=statistical),
             plot_schedule(history, plots, names=names, status=running),
         ]
-    route_png = plot_route(config, route, plots, history, status=running)
-    views_png = plot_views(config, route, plots)
+    if ball:
+        from vcrl.report.ball import ball_section
+
+        route_png, views_png = None, None
+        ball_html = ball_section(lab, run, plots, config["loop"]["confidence"])
+    else:
+        route_png = plot_route(config, route, plots, history, status=running)
+        views_png = plot_views(config, route, plots)
+        ball_html = ""
 
     # Table 1: requirements before and after each refinement (each change of the planned route)
     refinements, last = [], None
@@ -193,7 +206,7 @@ th{{background:#f3f3f3}}td:first-child{{text-align:left}}img{{max-width:100%}}</
 <h2>Training schedule (Figure 4, right)</h2>{_img(figs[1] if len(figs) > 1 else None)}
 <h2>Subtask requirements at each refinement (Table 1)</h2>{t1}
 <h2>Subsystems</h2>{t_sub}
-<h2>{"Route planned so far" if running else "Final route"}</h2>{_img(route_png)}
+{ball_html or f"<h2>{'Route planned so far' if running else 'Final route'}</h2>{_img(route_png)}"}
 {f"<h2>Egocentric image observations (the policies' input)</h2>{_img(views_png)}" if views_png else ""}
 </body></html>
 """
