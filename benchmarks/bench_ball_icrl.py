@@ -87,7 +87,7 @@ def report(rows: list[dict], seeds: list[int]) -> str:
 `python benchmarks/bench_ball_icrl.py --seeds {" ".join(map(str, seeds))}` at {git_rev()}, {time.strftime("%Y-%m-%d")};
 {cpu_model()}, 2 cores, JAX on the CPU, compilation cache off (every seed compiles).  One `vcrl run
 labyrinth-continuous --seed N` process per seed, one at a time, vcrl's default settings for the ball
-labyrinth (vcrl/data/ball-defaults.yaml: N_train 50k, N_max 250k, 64 x 64 PPO rollouts, certify margin 0.015).
+labyrinth (vcrl/data/ball-defaults.yaml: N_train 50k, N_max 250k, 64 x 64 PPO rollouts, certify margin 0.01).
 
 `end to end` is the certificate `satisfied` rests on: the Clopper-Pearson bound on fresh MuJoCo rollouts of
 the composed system from the initial distribution (counts beside it), at the confidence the attempt was

@@ -208,9 +208,13 @@ def markdown(rows: list[dict], meta: dict) -> str:
         "",
         f"The ball file as run (`labyrinth-continuous`, read at the start): {meta['ball']}.",
         "",
-        f"**Shared CPU**: another engineer's work ran on this machine at the same time, so the wall-clock numbers "
-        f"are noisy and low; steps per CPU-second are less affected.  Load average (1 min) {meta['load_start']:.2f} "
-        f"at the start, {meta['load_end']:.2f} at the end.",
+        (
+            "**Shared CPU**: other work ran on this machine at the same time, so the wall-clock numbers are noisy "
+            "and low; steps per CPU-second are less affected."
+            if meta["load_start"] > 1.5
+            else "Nothing else ran on the machine."
+        )
+        + f"  Load average (1 min) {meta['load_start']:.2f} at the start, {meta['load_end']:.2f} at the end.",
         "",
         table(header, out_rows),
         "",

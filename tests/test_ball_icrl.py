@@ -109,7 +109,7 @@ def test_untrained_composite_fails_and_estimates_are_seeded():
     est = be.estimate("c0", None, 32, 0.9, seed=5)
     again = be.estimate("c0", None, 32, 0.9, seed=5)
     assert est == again  # the same seed, the same rollouts
-    assert est.rollouts == 32 and est.lower_bound <= est.mean
+    assert est.rollouts == 32 and est.lower_bound <= est.mean  # 32: two draws in each of the 16 strata
     hlm = build_hlm(LAB.spec())
     comp = be.composite_rollouts(hlm, _route_policy(hlm, ["c0", "c4", "c5", "c9"]), {}, 16, seed=1)
     assert comp.rollouts == 16 and comp.successes == 0 and comp.steps > 0
@@ -192,3 +192,18 @@ def test_a_real_short_run_reports_and_resumes_after_sigkill_to_the_same_summary(
     resumed = json.loads(r.stdout)
     for key in ("status", "total_steps", "guaranteed_success", "predicted_success", "path", "subsystems"):
         assert resumed[key] == summary[key], key
+
+
+def test_monolithic_baseline_on_the_continuous_labyrinth(tmp_path):
+    """A real monolithic run (a few thousand steps): its bound is Clopper-Pearson on fresh rollouts of the final
+    policy, at the loop's confidence, and it is not satisfied."""
+    cfg = tmp_path / "config.yaml"
+    cfg.write_text("loop: {rollouts: 8, estimate_rollouts: 16}\n")
+    r = _vcrl("baseline", "monolithic", "labyrinth-continuous", "--max-steps", "4096", "--config", str(cfg), "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)
+    assert out["status"] == "budget_exhausted" and out["total_steps"] == 4096 and out["exact_success"] is None
+    assert out["rollouts"] == 16 and out["confidence"] == 0.95
+    k = round(out["estimate"] * 16)
+    assert out["guaranteed_success"] == pytest.approx(clopper_pearson_lower(k, 16, 0.95))
+    assert len(out["curve"]) == 1

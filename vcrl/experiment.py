@@ -109,15 +109,7 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
             text = layout_text(lay, f"built by vcrl {__version__} from the rooms labyrinth {lay.source}")
         description = {"name": lay.name, "source": lay.source, "text": text}
         default_delta = lay.delta
-    loop = dict(user.get("loop", {}))
-    if seed is not None:
-        loop["seed"] = seed
-    if delta is not None:
-        loop["delta"] = delta
-    try:
-        icrl = ICRLConfig.from_dict(loop)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"invalid loop parameter: {exc}") from None
+    icrl = _loop_config(dict(user.get("loop", {})), seed, delta)
     image_obs = (user.get("env") or {}).get("observation") == "pixels"
     try:
         ppo = from_mapping(
@@ -199,13 +191,10 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         raise ConfigError(
             f"the sb3 section sets Stable-Baselines3 hyperparameters: it needs trainer sb3:ALGORITHM, not {trainer}"
         )
-    versions: dict[str, str | None] = {}
     extra_pkgs = ("stable-baselines3", "torch") if sb3 is not None else ()
-    for pkg in ("numpy", "scipy", "jax", "jaxlib", "flax", "optax", "minigrid", "gymnasium", "pyscipopt", *extra_pkgs):
-        try:
-            versions[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            versions[pkg] = None
+    versions = _versions(
+        ("numpy", "scipy", "jax", "jaxlib", "flax", "optax", "minigrid", "gymnasium", "pyscipopt", *extra_pkgs)
+    )
     return {
         "vcrl_version": __version__,
         "python": platform.python_version(),
@@ -221,6 +210,15 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         "loop": asdict(icrl)
         | {"delta": icrl.delta if icrl.delta is not None else default_delta, "budget": icrl.total_budget},
     }
+
+
+def _loop_config(loop: dict, seed: int | None, delta: float | None) -> ICRLConfig:
+    """The loop parameters with the command line's seed and delta on top (one line if any is invalid)."""
+    loop = {**loop, **({"seed": seed} if seed is not None else {}), **({"delta": delta} if delta is not None else {})}
+    try:
+        return ICRLConfig.from_dict(loop)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"invalid loop parameter: {exc}") from None
 
 
 def _versions(packages) -> dict[str, str | None]:
@@ -255,15 +253,7 @@ def _resolve_ball(layout: str, user: dict, seed: int | None, delta: float | None
             "the continuous labyrinth's policies observe the ball's state (position, target, velocity): "
             "env observation must be state"
         )
-    loop = {**defaults["loop"], **dict(user.get("loop") or {})}
-    if seed is not None:
-        loop["seed"] = seed
-    if delta is not None:
-        loop["delta"] = delta
-    try:
-        icrl = ICRLConfig.from_dict(loop)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"invalid loop parameter: {exc}") from None
+    icrl = _loop_config({**defaults["loop"], **dict(user.get("loop") or {})}, seed, delta)
     if icrl.estimator != "rollouts":
         raise ConfigError("the continuous labyrinth has no tabular model: estimator must be rollouts")
     try:
@@ -583,18 +573,18 @@ def monolithic(layout: str, user: dict, seed: int, max_steps: int, delta: float 
     }
 
 
-#: The monolithic ball policy is looked at every MONOLITHIC_EVERY training steps with MONOLITHIC_LOOK rollouts
-#: (to decide when to stop; an untrained policy's episodes last all 2000 decisions), and bounded at the end
-#: with MONOLITHIC_FINAL fresh rollouts
-MONOLITHIC_EVERY, MONOLITHIC_LOOK, MONOLITHIC_FINAL = 500_000, 100, 1000
+#: The monolithic ball policy is looked at every MONOLITHIC_EVERY training steps (an untrained policy's episodes
+#: last all 2000 decisions, so looks are costly)
+MONOLITHIC_EVERY = 500_000
 
 
 def _monolithic_ball(config: dict, seed: int, max_steps: int, on_event, t0: float) -> dict:
     """The monolithic baseline on the continuous labyrinth: one JAX PPO policy from the start disc to the goal
     (T = task_horizon decisions), the same PPO settings and reward as the subsystems.
 
-    Every MONOLITHIC_EVERY steps, MuJoCo rollouts decide whether to stop (a point estimate); the reported
-    bound comes from fresh rollouts of the final policy, so the stopping looks do not touch it."""
+    Every MONOLITHIC_EVERY steps, `loop.rollouts` MuJoCo rollouts decide whether to stop (a point estimate);
+    the reported bound comes from `loop.estimate_rollouts` fresh rollouts of the final policy, so the stopping
+    looks do not touch it."""
     from dataclasses import replace
 
     from vcrl.backends.ball import BallBackend
@@ -612,13 +602,13 @@ def _monolithic_ball(config: dict, seed: int, max_steps: int, on_event, t0: floa
     mean, curve = 0.0, list[tuple[int, float]]()
     while backend.steps(state) < max_steps:
         state = backend.train("task", state, min(chunk, max_steps - backend.steps(state)), seed)
-        mean = backend.estimate("task", state, MONOLITHIC_LOOK, conf, seed + len(curve) + 1).mean
+        mean = backend.estimate("task", state, config["loop"]["rollouts"], conf, seed + len(curve) + 1).mean
         curve.append((backend.steps(state), mean))
         if on_event:
             on_event({"event": "monolithic", "steps": backend.steps(state), "success": mean, "exact": False})
         if mean >= 1 - d:
             break
-    final = backend.estimate("task", state, MONOLITHIC_FINAL, conf, seed + 10**6)
+    final = backend.estimate("task", state, config["loop"]["estimate_rollouts"], conf, seed + 10**6)
     return {
         "status": "satisfied" if final.lower_bound >= 1 - d else "budget_exhausted",
         "seed": seed,

@@ -4,7 +4,8 @@ Gymnasium 1.0 removed entry-point plugins, so a package registers its ids
 itself.  Entry points are strings, so registering imports neither MiniGrid
 nor the environment module.  Two ids name the same environment:
 `vcrl/Labyrinth-v0`, and `Labyrinth-v0`, which
-`gymnasium.make("vcrl.envs:Labyrinth-v0")` finds after importing `vcrl.envs`.
+`gymnasium.make("vcrl.envs:Labyrinth-v0")` finds after importing `vcrl.envs`;
+`vcrl/BallLabyrinth-v0` is the continuous labyrinth (`vcrl.envs.ball_gym`).
 
 `import vcrl` must not import Gymnasium itself (0.2-0.4 s, with NumPy): the
 CLI's `--help` answers in well under 0.5 s.  So if Gymnasium is already
@@ -25,7 +26,7 @@ ENTRY_POINTS = {"vcrl/BallLabyrinth-v0": "vcrl.envs.ball_gym:BallLabyrinthEnv"} 
 
 
 def register_envs() -> None:
-    """Register every id in `ENV_IDS` with Gymnasium's registry (idempotent)."""
+    """Register every id in `ENV_IDS` and `ENTRY_POINTS` with Gymnasium's registry (idempotent)."""
     import gymnasium
 
     for env_id in ENV_IDS + tuple(ENTRY_POINTS):

@@ -193,9 +193,10 @@ class BallBackend:
     # -- verification --------------------------------------------------------------------------
 
     def estimate(self, name: str, state, n_rollouts: int, confidence: float, seed: int) -> Estimate:
-        """Rollouts from the stratified entry distribution of `name`; the bound covers that distribution."""
+        """Rollouts from the stratified entry distribution of `name` (`n_rollouts` rounded up to a multiple of the
+        number of strata, so that every stratum gets as many); the bound covers that distribution."""
         rng = np.random.default_rng([seed, 2])
-        n = max(int(n_rollouts), self.strata.n)
+        n = -(-max(int(n_rollouts), 1) // self.strata.n) * self.strata.n
         pos, vel = self._entries(rng, n, self.lab.subsystem(name).entry, stratified=True)
         first = np.full(n, self._index[name])
         ok, steps, _ = self.run(pos, vel, first, {name: state} if state is not None else {}, lambda *_: True, rng)
@@ -211,15 +212,12 @@ class BallBackend:
         def choose(i: int, point: str) -> int | bool:
             if point in target:
                 return True
-            row = meta_policy.rows[hlm.class_of(point)]
+            s = hlm.class_of(point)
             decisions[i] += 1
-            if not row or decisions[i] > MAX_DECISIONS:
+            if not meta_policy.rows[s] or decisions[i] > MAX_DECISIONS:
                 return False
-            ks = sorted(row)
-            cdf, u = np.cumsum([row[k] for k in ks]), rng.random()
-            if u >= cdf[-1]:  # a row summing to less than 1 stops with the rest: a failure (vcrl.verify.montecarlo)
-                return False
-            return self._index[hlm.names[ks[int((u >= cdf).sum())]]]
+            k = meta_policy.draw(s, rng.random())
+            return False if k is None else self._index[hlm.names[k]]
 
         pos, vel = self._entries(rng, n, self.lab.start, stratified=False)
         firsts = [choose(i, self.lab.start) for i in range(n)]

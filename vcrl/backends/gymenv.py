@@ -200,15 +200,13 @@ class GymBackend:
         def decide(ep: int, inner, region: str):
             if region in target:
                 return True
-            row = meta_policy.rows[hlm.class_of(region)]
+            s = hlm.class_of(region)
             decisions[ep] = decisions.get(ep, 0) + 1
-            if not row or decisions[ep] > MAX_DECISIONS:
+            if not meta_policy.rows[s] or decisions[ep] > MAX_DECISIONS:
                 return False
-            ks = sorted(row)
-            cdf, u = np.cumsum([row[k] for k in ks]), rng.random()
-            if u >= cdf[-1]:  # a row summing to less than 1 stops with the rest: a failure (vcrl.verify.montecarlo)
+            k = meta_policy.draw(s, rng.random())
+            if k is None:
                 return False
-            k = ks[int((u >= cdf).sum())]
             inner.subsystem = hlm.names[k]
             return envs[id(inner)].reset(options={"vcrl_continue": True})
 

@@ -64,6 +64,17 @@ class MetaPolicy:
                 out[s, k] = v
         return out
 
+    def draw(self, s: int, u: float) -> int | None:
+        """The subsystem index drawn in state s by the uniform number u in [0, 1) (inverse CDF over the row in
+        index order), or None: an empty row, or u beyond a row summing to less than 1 (the rest is stopping,
+        a failure, as in `vcrl.verify.montecarlo`)."""
+        row = self.rows[s]
+        if not row:
+            return None
+        ks = sorted(row)
+        cdf = np.cumsum([row[k] for k in ks])
+        return None if u >= cdf[-1] else ks[int((u >= cdf).sum())]
+
     def choice(self, s: int) -> int | None:
         """The subsystem index chosen deterministically in state s, or None."""
         r = self.rows[s]

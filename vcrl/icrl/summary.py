@@ -18,7 +18,8 @@ def guarantee_statement(state: LoopState, config: ICRLConfig) -> str:
     if state.status == "satisfied" and state.attempts:
         last = state.history[-1]["certifications"][-1]
         how = (
-            "end to end, on fresh rollouts of the composed system from the initial state; the HLM bound "
+            "end to end, on fresh rollouts of the composed system from the initial state, drawn as the "
+            "environment starts it; the HLM bound "
             f"{last['hlm_value_conditional']:.6g} holds only for the sampled entry distributions"
             if "end_to_end" in last
             else "on fresh rollouts of each route subsystem from every entry state"
