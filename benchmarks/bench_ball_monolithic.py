@@ -2,7 +2,7 @@
 
 One JAX PPO policy from the start disc to the goal (episodes of task_horizon = 2000 decisions), the same PPO
 settings and the same (shaped) reward as ICRL's subsystems, trained to `--max-steps` or until a look (every
-500k steps, 300 rollouts) reaches 1 - delta; its bound is Clopper-Pearson on 300 fresh MuJoCo rollouts of the
+500k steps, 304 rollouts) reaches 1 - delta; its bound is Clopper-Pearson on 304 fresh MuJoCo rollouts of the
 final policy at confidence 0.95.  One process per seed, one after the other.
 
     python benchmarks/bench_ball_monolithic.py --seeds 0 1 --max-steps 6500000
@@ -61,8 +61,9 @@ def main() -> int:
 
 `python benchmarks/bench_ball_monolithic.py --seeds {" ".join(map(str, args.seeds))} --max-steps {args.max_steps}`
 at {git_rev()}, {time.strftime("%Y-%m-%d")}; {cpu_model()}, 2 cores, one process at a time.  `bound` is the
-Clopper-Pearson lower bound (confidence 0.95) on the task success of the final policy from 300 fresh MuJoCo
-rollouts; `curve` is the point estimate of each look (300 rollouts every 500k steps), which decides when to
+Clopper-Pearson lower bound (confidence 0.95) on the task success of the final policy from 304 fresh MuJoCo
+rollouts (300 rounded up to the 16 entry strata); `curve` is the point estimate of each look (304 rollouts every
+500k steps), which decides when to
 stop and is not a certificate.
 
 {table(header + ["curve (steps: estimate)"], body)}

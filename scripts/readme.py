@@ -257,11 +257,14 @@ def block_ball() -> str:
     """ICRL on the continuous labyrinth over seeds, from ball-icrl.md (and the training paths, ball-paths.md)."""
     text = (RESULTS / "ball-icrl.md").read_text()
     rows = md_tables(RESULTS / "ball-icrl.md")[0]
-    cpu = re.search(r"; (.+?), 2 cores", text)
+    cpu = re.search(r";\s+([^;\n]+?), 2 cores", text)
     ok = re.search(r"\*\*Satisfied: (\d+/\d+)\.\*\*", text)
+    med = re.search(r"training steps ([\d,]+),\s+wall (\d+) s", text)
     lines = [
         f"`benchmarks/results/ball-icrl.md` ({cpu.group(1) if cpu else 'the benchmark machine'}, 2 cores, "
-        f"compilation cache off): satisfied on {ok.group(1) if ok else '?'} seeds.",
+        f"compilation cache off): satisfied on {ok.group(1) if ok else '?'} seeds; medians "
+        f"{med.group(1) if med else '?'} training steps and {med.group(2) if med else '?'} s for the whole process "
+        "(the paper: 450k steps, 60 minutes on a GPU laptop).",
         "",
         "| seed | status | training steps | end to end (certificate) | HLM bound (conditional) | empirical | wall (s) |",
         "|---:|---|---:|---:|---:|---:|---:|",
@@ -271,6 +274,10 @@ def block_ball() -> str:
         f"{r['HLM (cond.)']} | {r['empirical']} | {r['wall (s)']} |"
         for r in rows
     ]
+    mono = RESULTS / "ball-monolithic.md"
+    if mono.exists():
+        lines += ["", "The monolithic baseline (`benchmarks/results/ball-monolithic.md`):", ""]
+        lines += [ln for ln in mono.read_text().splitlines() if ln.startswith("|")]
     paths = RESULTS / "ball-paths.md"
     if paths.exists():
         lines += ["", "Training paths, side by side (`benchmarks/results/ball-paths.md`):", ""]

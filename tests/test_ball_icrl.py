@@ -207,3 +207,13 @@ def test_monolithic_baseline_on_the_continuous_labyrinth(tmp_path):
     k = round(out["estimate"] * 16)
     assert out["guaranteed_success"] == pytest.approx(clopper_pearson_lower(k, 16, 0.95))
     assert len(out["curve"]) == 1
+
+
+def test_a_certify_margin_that_leaves_no_route_plannable_is_refused(tmp_path):
+    """0.985^4 = 0.941 < 0.95 on the shortest route (four subsystems): such a run would train until its budget."""
+    cfg = tmp_path / "config.yaml"
+    cfg.write_text("loop: {certify_margin: 0.015}\n")
+    r = _vcrl("run", "labyrinth-continuous", "--config", str(cfg), "--out", str(tmp_path / "r"), timeout=120)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and "4 subsystems (0.9413 < 0.95)" in lines[0], r.stderr
+    assert "below 0.01274" in lines[0] and not (tmp_path / "r").exists()

@@ -507,9 +507,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     plan.set_defaults(func=cmd_plan)
 
-    run = sub.add_parser("run", help="run ICRL (Algorithm 1) on a labyrinth layout or a system file")
+    run = sub.add_parser("run", help="run ICRL (Algorithm 1) on a labyrinth layout, a system file or a ball file")
     run.add_argument(
-        "layout", nargs="?", help="a layout or system file, or a built-in layout (labyrinth, labyrinth-pixels)"
+        "layout",
+        nargs="?",
+        help="a layout, system or ball file, or a built-in (labyrinth, labyrinth-pixels, labyrinth-continuous)",
     )
     run.add_argument("--seed", type=_integer(0), help="random seed (default 0)")
     run.add_argument("--out", metavar="DIR", help="run directory (default runs/<layout>-seed<N>-<time>)")
@@ -562,7 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
     base = sub.add_parser("baseline", help="baselines to compare ICRL against")
     base_sub = base.add_subparsers(dest="baseline", required=True, parser_class=_Parser)
     mono = base_sub.add_parser("monolithic", help="one PPO policy from the initial state to the target")
-    mono.add_argument("layout", help="labyrinth, or a layout file")
+    mono.add_argument("layout", help="labyrinth, labyrinth-continuous, or a layout or ball file")
     mono.add_argument(
         "--max-steps", type=_integer(1), default=30_000_000, metavar="N", help="step bound (default 30,000,000)"
     )

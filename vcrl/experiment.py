@@ -221,6 +221,28 @@ def _loop_config(loop: dict, seed: int | None, delta: float | None) -> ICRLConfi
         raise ConfigError(f"invalid loop parameter: {exc}") from None
 
 
+def _check_margin(spec, icrl: ICRLConfig) -> None:
+    """In rollouts mode a working value is at most 1 - certify_margin, so a route of n subsystems can be planned
+    only if (1 - margin)^n >= 1 - delta: a margin that leaves no route plannable would train until the budget
+    is spent.  (Not for runs that inherit library bounds, whose planning values are those bounds.)"""
+    import numpy as np
+
+    from vcrl.hlm import build_hlm
+    from vcrl.hlm.planning import ShortestPathGraph
+
+    hlm = build_hlm(spec)
+    found = ShortestPathGraph(hlm).path_from_initial(np.ones(hlm.n_subsystems))
+    if found is None:  # no route at all: the planner says so
+        return
+    n, m, need = len(found[1]), icrl.certify_margin, 1.0 - spec.task.delta
+    if (1.0 - m) ** n < need:
+        raise ConfigError(
+            f"certify_margin {m:g} leaves no route plannable: working values are at most 1 - {m:g}, and the shortest "
+            f"route has {n} subsystems ({(1.0 - m) ** n:.4f} < {need:g}); use a margin below "
+            f"{1.0 - need ** (1.0 / n):.4g}"
+        )
+
+
 def _versions(packages) -> dict[str, str | None]:
     out: dict[str, str | None] = {}
     for pkg in packages:
@@ -256,6 +278,7 @@ def _resolve_ball(layout: str, user: dict, seed: int | None, delta: float | None
     icrl = _loop_config({**defaults["loop"], **dict(user.get("loop") or {})}, seed, delta)
     if icrl.estimator != "rollouts":
         raise ConfigError("the continuous labyrinth has no tabular model: estimator must be rollouts")
+    _check_margin(lab.spec(icrl.delta), icrl)
     try:
         ppo = from_mapping(PPOConfig, {**defaults["ppo"], **dict(user.get("ppo") or {})}, "ppo parameters")
     except (TypeError, ValueError) as exc:

@@ -17,7 +17,8 @@ experiments:
       action: disc             # disc: force * a / max(1, |a|) (the paper); box: force * a per component (Unity, force 3)
     entry: {radius: 0.5, speed: 0.5}   # entry states: uniform within 0.5 m of the entry point, speed <= 0.5 m/s
     exit: {radius: 0.5, speed: 0.5}    # success: within 0.5 m of the exit point at a speed <= 0.5 m/s
-    horizon: 300               # T_c in decisions, for subsystems that set none
+    reward: {progress: 0.3, brake: 1.0}   # the training reward (`Reward`; the default is the paper's)
+    horizon: 250               # T_c of every subsystem, in decisions
     task_horizon: 2000         # decisions per episode of the whole task (the monolithic baseline)
 
 Geometry: map cell (i, j) (column i, row j) is the square [i s, (i+1) s] x
@@ -290,7 +291,7 @@ def ball_from_dict(data: Any, source: str = "", base: Path | None = None, text: 
     physics = _section(data.get("physics"), Physics, source, "physics")
     entry = _section(data.get("entry"), Condition, source, "entry")
     exit_ = _section(data.get("exit"), Condition, source, "exit")
-    horizon = _positive(data.get("horizon", 300), "horizon", source, integer=True)
+    horizon = _positive(data.get("horizon", 250), "horizon", source, integer=True)
     task_horizon = _positive(data.get("task_horizon", 2000), "task_horizon", source, integer=True)
     s, r = physics.cell, physics.radius
     if 2 * r >= s:

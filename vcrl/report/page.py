@@ -101,7 +101,12 @@ def write_report(run_dir: str | Path) -> Path:
     elif ball:  # the continuous labyrinth: colours by its layout's subsystem order
         from vcrl.envs.ball import ball_from_text
 
-        lab = ball_from_text(config["layout"]["text"], config["layout"]["source"])
+        try:
+            lab = ball_from_text(config["layout"]["text"], config["layout"]["source"])
+        except SpecError as exc:  # BallError is a SpecError
+            raise RunDirError(
+                f"{run / 'config.yaml'}: its ball file does not load: {' '.join(str(exc).split())}"
+            ) from None
         names = list(lab.names)
     else:  # colours by the layout's subsystem order, the same in every figure
         try:
@@ -202,8 +207,8 @@ th{{background:#f3f3f3}}td:first-child{{text-align:left}}img{{max-width:100%}}</
 <h1>ICRL on {html.escape(config["layout"]["name"])}: {html.escape(status)}</h1>
 <p>{html.escape(_explain(statistical, config["loop"]["confidence"], inherited))} The predicted success uses point estimates, as the paper does.</p>
 <h2>The run</h2>{numbers}
-<h2>Task success over training (Figure 4, left)</h2>{_img(figs[0] if figs else None)}
-<h2>Training schedule (Figure 4, right)</h2>{_img(figs[1] if len(figs) > 1 else None)}
+<h2>Task success over training (Figure {5 if ball else 4}, left)</h2>{_img(figs[0] if figs else None)}
+<h2>Training schedule (Figure {5 if ball else 4}, right)</h2>{_img(figs[1] if len(figs) > 1 else None)}
 <h2>Subtask requirements at each refinement (Table 1)</h2>{t1}
 <h2>Subsystems</h2>{t_sub}
 {ball_html or f"<h2>{'Route planned so far' if running else 'Final route'}</h2>{_img(route_png)}"}
