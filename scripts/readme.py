@@ -274,6 +274,16 @@ def block_ball() -> str:
         f"{r['HLM (cond.)']} | {r['empirical']} | {r['wall (s)']} |"
         for r in rows
     ]
+    cov = RESULTS / "ball-coverage.md"
+    if cov.exists():
+        truth = re.search(r"fresh rollouts: \*\*([\d.]+)\*\*", cov.read_text())
+        lines += [
+            "",
+            "Coverage of the per-subsystem bound (`benchmarks/results/ball-coverage.md`: c0 with a short T_c, "
+            f"true success {truth.group(1) if truth else '?'} from 40,960 rollouts):",
+            "",
+        ]
+        lines += [ln for ln in cov.read_text().splitlines() if ln.startswith("|")]
     mono = RESULTS / "ball-monolithic.md"
     if mono.exists():
         lines += ["", "The monolithic baseline (`benchmarks/results/ball-monolithic.md`):", ""]

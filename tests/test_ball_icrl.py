@@ -12,14 +12,21 @@ import sys
 import mujoco
 import numpy as np
 import pytest
-from scipy.stats import binom
 
 from vcrl.backends.ball import BallBackend
-from vcrl.envs.ball import load_ball
+from vcrl.envs.ball import load_ball, mjcf
 from vcrl.envs.ball_sim import BallSim, Strata, features, judge, sample_entries
 from vcrl.hlm import build_hlm
 from vcrl.hlm.planning import MetaPolicy
 from vcrl.verify.estimate import clopper_pearson_lower
+
+
+def cp_lower(k: int, n: int, confidence: float) -> float:
+    """The one-sided Clopper-Pearson lower bound, straight from the beta quantile (the oracle)."""
+    from scipy.stats import beta
+
+    return 0.0 if k == 0 else float(beta.ppf(1.0 - confidence, k, n - k + 1))
+
 
 LAB = load_ball("labyrinth-continuous")
 
@@ -30,7 +37,7 @@ def test_batched_rollout_equals_mj_step_one_ball_at_a_time():
     pos, vel = sample_entries(rng, 16, LAB.points["p5_2"], 0.5, 0.5)
     act = rng.uniform(-1.5, 1.5, (16, 2))
     pos_k, vel_k = sim.advance(pos, vel, act)
-    m = mujoco.MjModel.from_xml_string(__import__("vcrl.envs.ball", fromlist=["mjcf"]).mjcf(LAB))
+    m = mujoco.MjModel.from_xml_string(mjcf(LAB))
     for i in range(16):
         d = mujoco.MjData(m)
         d.qpos[:], d.qvel[:] = pos[i], vel[i]
@@ -114,8 +121,7 @@ def test_untrained_composite_fails_and_estimates_are_seeded():
     comp = be.composite_rollouts(hlm, _route_policy(hlm, ["c0", "c4", "c5", "c9"]), {}, 16, seed=1)
     assert comp.rollouts == 16 and comp.successes == 0 and comp.steps > 0
     # the bound is Clopper-Pearson on the pooled count of the stratified draws
-    assert est.lower_bound == pytest.approx(clopper_pearson_lower(sum(est.successes), est.rollouts, 0.9))
-    assert binom.cdf(0, 1, 0.5) == 0.5  # scipy's binomial, the bound's own oracle family, is the one imported
+    assert est.lower_bound == pytest.approx(cp_lower(sum(est.successes), est.rollouts, 0.9))
 
 
 def _vcrl(*args: str, timeout: float = 600):
@@ -205,7 +211,7 @@ def test_monolithic_baseline_on_the_continuous_labyrinth(tmp_path):
     assert out["status"] == "budget_exhausted" and out["total_steps"] == 4096 and out["exact_success"] is None
     assert out["rollouts"] == 16 and out["confidence"] == 0.95
     k = round(out["estimate"] * 16)
-    assert out["guaranteed_success"] == pytest.approx(clopper_pearson_lower(k, 16, 0.95))
+    assert out["guaranteed_success"] == pytest.approx(cp_lower(k, 16, 0.95))
     assert len(out["curve"]) == 1
 
 
@@ -217,3 +223,17 @@ def test_a_certify_margin_that_leaves_no_route_plannable_is_refused(tmp_path):
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 2 and len(lines) == 1 and "4 subsystems (0.9413 < 0.95)" in lines[0], r.stderr
     assert "below 0.01274" in lines[0] and not (tmp_path / "r").exists()
+
+
+def test_a_meta_policy_that_stops_gives_failed_episodes_the_report_draws(tmp_path):
+    from vcrl.report.ball import trajectory_figure
+
+    be = BallBackend(LAB)
+    hlm = build_hlm(LAB.spec())
+    stop = MetaPolicy([{} for _ in range(hlm.n_states)])
+    assert be.composite_rollouts(hlm, stop, {}, 4, seed=0).successes == 0
+    episodes = be.trajectories(hlm, stop, {}, 3, seed=0)
+    assert [ep["outcome"] for ep in episodes] == ["stopped"] * 3
+    partial = be.trajectories(hlm, _route_policy(hlm, ["c0"]), {}, 2, seed=0)  # c0 runs, then nothing is chosen
+    assert all(ep["segments"][0]["subsystem"] == "c0" for ep in partial)
+    assert trajectory_figure(LAB, episodes + partial, tmp_path / "t.png").stat().st_size > 0

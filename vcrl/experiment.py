@@ -259,7 +259,9 @@ def _resolve_ball(layout: str, user: dict, seed: int | None, delta: float | None
     from vcrl.learn.ppo import PPOConfig
 
     lab = load_ball(layout)
-    defaults = yamlio.load((Path(__file__).parent / "data" / "ball-defaults.yaml").read_text())
+    from vcrl.backends.ball import ball_defaults
+
+    defaults = ball_defaults()
     trainer = trainer or user.get("trainer", "ppo")
     if trainer != "ppo":
         raise ConfigError(

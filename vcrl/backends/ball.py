@@ -52,8 +52,14 @@ from vcrl.learn import OnUpdate
 from vcrl.verify.estimate import Estimate, estimate_from_counts
 
 MAX_DECISIONS = 1000  # meta-policy decisions per composite episode (as vcrl.verify.montecarlo)
-#: PPO settings of the continuous labyrinth where the config sets none: 64 balls x 64 decisions per rollout
-DEFAULT_PPO = {"n_envs": 64, "n_steps": 64}
+DEFAULTS = Path(__file__).resolve().parent.parent / "data" / "ball-defaults.yaml"
+
+
+def ball_defaults() -> dict:
+    """The settings of a continuous-labyrinth run where the user sets none (vcrl/data/ball-defaults.yaml)."""
+    from vcrl import yamlio
+
+    return dict(yamlio.load(DEFAULTS.read_text()))
 
 
 class BallPPOTrainer(JaxPPOTrainer):
@@ -105,7 +111,7 @@ class BallBackend:
         self.lab, self.spec = lab, lab.spec()
         self.sim = BallSim(lab)
         self.strata = strata or Strata()
-        self.trainer = BallPPOTrainer(lab, {**DEFAULT_PPO, **dict(ppo or {})}, self.sim)
+        self.trainer = BallPPOTrainer(lab, {**ball_defaults()["ppo"], **dict(ppo or {})}, self.sim)
         self._index = {c.name: k for k, c in enumerate(lab.subsystems)}
 
     # -- training ---------------------------------------------------------------------------

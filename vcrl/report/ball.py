@@ -3,7 +3,7 @@ MuJoCo as a GIF (the success curves and training schedule are the report's own, 
 
 Episodes are plain data (as read from JSON), positions in metres:
 
-    {"outcome": "success" | "lava" | "timeout",
+    {"outcome": "success" | "lava" | "timeout" | "stopped",   # stopped: the meta-policy chose nothing
      "segments": [{"subsystem": "c0", "xy": [[x, y], ...]}, ...]}
 
 Each subsystem keeps the colour it has in every other figure of the report
@@ -37,7 +37,7 @@ from vcrl.report.colours import subsystem_colours
 from vcrl.report.figures import LEGEND
 from vcrl.report.mpl import pyplot, save
 
-OUTCOMES = ("success", "lava", "timeout")
+OUTCOMES = ("success", "lava", "timeout", "stopped")
 FLOOR = "#f2f0e9"
 WALL = "0.55"
 LAVA = "#ff8c1a"
@@ -124,7 +124,7 @@ def _draw_map(ax: Any, lab: BallLabyrinth) -> None:
 def draw_trajectories(lab: BallLabyrinth, episodes: Sequence[Mapping], *, title: str | None = None) -> Any:
     """The map in metres (walls grey, lava orange, floor light), every point's entry disc (filled) and exit
     disc (outlined) with its name, and each episode as polylines coloured by subsystem: a red x at the end of a
-    failure (lava, timeout), a green dot at the end of a success (the exit it reached).
+    failure (lava, timeout, stopped), a green dot at the end of a success (the exit it reached).
 
     Artists carry gids: `trajectory-<episode>-<segment>-<subsystem>`, `end-<episode>-<outcome>`,
     `wall-<k>`, `lava-<k>`, `point-<name>`."""
@@ -155,7 +155,7 @@ def draw_trajectories(lab: BallLabyrinth, episodes: Sequence[Mapping], *, title:
     handles: list[Any] = [Line2D([], [], color=colours[n], lw=2, label=n) for n in colours if n in set(used)]
     handles += [
         Line2D([], [], ls="none", marker="o", ms=6, color=SUCCESS, mec="black", mew=0.6, label="success"),
-        Line2D([], [], ls="none", marker="x", ms=8, mew=2.0, color=FAILURE, label="failure: lava or timeout"),
+        Line2D([], [], ls="none", marker="x", ms=8, mew=2.0, color=FAILURE, label="failure: lava, timeout or stop"),
         Patch(fc=DISC, alpha=0.4, label=f"entry disc ({lab.entry.radius:g} m), exit ring ({lab.exit.radius:g} m)"),
         Patch(fc=WALL, label="wall"),
         Patch(fc=LAVA, label="lava"),
