@@ -268,9 +268,8 @@ def _resolve_ball(layout: str, user: dict, seed: int | None, delta: float | None
             f"the continuous labyrinth trains with vcrl's JAX PPO on MuJoCo (trainer ppo), not {trainer}; "
             "benchmarks/bench_ball_paths.py measures the other training paths"
         )
-    for sec in ("sb3",):
-        if user.get(sec) is not None:
-            raise ConfigError(f"the {sec} section needs an sb3 trainer; the continuous labyrinth trains with ppo")
+    if user.get("sb3") is not None:
+        raise ConfigError("the sb3 section needs an sb3 trainer; the continuous labyrinth trains with ppo")
     env = {k: v for k, v in (user.get("env") or {}).items() if v is not None}
     if env.get("observation", "state") != "state" or set(env) - {"observation"}:
         raise ConfigError(
