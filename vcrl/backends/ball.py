@@ -44,7 +44,7 @@ import numpy as np
 
 from vcrl.backends.trainers import JaxPPOTrainer
 from vcrl.envs.ball import BallLabyrinth
-from vcrl.envs.ball_sim import BallSim, Strata, features, judge, sample_entries
+from vcrl.envs.ball_sim import BallSim, Strata, features, outcome, sample_entries
 from vcrl.hlm.model import HLM
 from vcrl.hlm.planning import MetaPolicy
 from vcrl.icrl.backend import CompositeRollouts
@@ -164,16 +164,16 @@ class BallBackend:
                 else:
                     action[sel] = self.trainer.mean_actions(st, features(lab, pos[rows], vel[rows], exits[k]))
             pos_k, vel_k = self.sim.advance(pos[idx], vel[idx], action)
-            outcome, _ = judge(lab, pos[idx], vel[idx], pos_k, vel_k, exits[cur[idx]])
+            result = outcome(lab, pos_k, vel_k, exits[cur[idx]])  # counts only: no reward shaping here
             pos[idx], vel[idx] = pos_k[:, -1], vel_k[:, -1]
             t[idx] += 1
             steps += len(idx)
             if segs is not None:
                 for j, i in enumerate(idx):
                     segs[i][-1][1].extend(pos_k[j].tolist())
-            lava = idx[outcome == -1]
+            lava = idx[result == -1]
             active[lava], outcome_of[lava] = False, "lava"
-            for i in idx[outcome == 1]:  # exits: the next subsystem, or the end of the episode
+            for i in idx[result == 1]:  # exits: the next subsystem, or the end of the episode
                 nxt = on_exit(int(i), subs[cur[i]].exit)
                 if isinstance(nxt, bool):
                     active[i], success[i] = False, nxt
@@ -182,7 +182,7 @@ class BallBackend:
                     cur[i], t[i] = nxt, 0
                     if segs is not None:
                         segs[i].append((subs[nxt].name, [pos[i].tolist()]))
-            running = idx[outcome == 0]
+            running = idx[result == 0]
             active[running[t[running] >= horizon[cur[running]]]] = False  # T_c reached: a failure
         episodes = None
         if segs is not None:

@@ -137,16 +137,25 @@ def judge(
     (module docstring); the reward is the ball file's (`vcrl.envs.ball.Reward`)."""
     rw = lab.reward
     target = np.asarray(exit_point, dtype=np.float64).reshape(-1, 2)
-    lava = lab.in_lava(pos_k).any(axis=1)
+    result = outcome(lab, pos_k, vel_k, target)
+    lava, ok = result == -1, result == 1
     end_p, end_v = pos_k[:, -1], vel_k[:, -1]
     dist = np.linalg.norm(end_p - target, axis=1)
-    ok = (dist <= lab.exit.radius) & (np.linalg.norm(end_v, axis=1) <= lab.exit.speed) & ~lava
-    outcome = np.where(lava, -1, np.where(ok, 1, 0)).astype(np.int8)
     step = -rw.distance * dist
     if rw.progress:  # potential-based shaping (Ng et al. 1999): progress * (phi(after) - phi(before))
         step = step + rw.progress * (_potential(lab, target, end_p, end_v) - _potential(lab, target, pos0, vel0))
     reward = np.where(lava, rw.lava, np.where(ok, rw.success, step))
-    return outcome, reward
+    return result, reward
+
+
+def outcome(lab: BallLabyrinth, pos_k: np.ndarray, vel_k: np.ndarray, exit_point) -> np.ndarray:
+    """A decision's outcome alone (-1 lava, +1 exit reached, 0 running), without the training reward: what
+    rollouts that count successes need."""
+    target = np.asarray(exit_point, dtype=np.float64).reshape(-1, 2)
+    lava = lab.in_lava(pos_k).any(axis=1)
+    dist = np.linalg.norm(pos_k[:, -1] - target, axis=1)
+    ok = (dist <= lab.exit.radius) & (np.linalg.norm(vel_k[:, -1], axis=1) <= lab.exit.speed) & ~lava
+    return np.where(lava, -1, np.where(ok, 1, 0)).astype(np.int8)
 
 
 GEODESIC_RESOLUTION = 8  # grid nodes per map cell and axis for `geodesic`
