@@ -458,7 +458,7 @@ def cmd_library(args) -> int:
             table.add_row(
                 k,
                 f"{e.bound:.4f}",
-                f"{e.capability:.4f}",
+                "-" if e.capability is None else f"{e.capability:.4f}",
                 f"{e.estimate:.4f}",
                 f"{e.steps:,}",
                 e.trained_in,
@@ -466,10 +466,16 @@ def cmd_library(args) -> int:
             )
         _console().print(table)
         return 0
-    from vcrl.envs.layout import load_layout
+    from vcrl.envs.ball import is_ball_text, load_ball
+    from vcrl.envs.layout import load_layout, resolve_layout_path
     from vcrl.transfer.sequence import reusable
 
-    rows = reusable(library, load_layout(args.layout))
+    path = resolve_layout_path(args.layout)
+    try:
+        ball = path.is_file() and is_ball_text(path.read_text())
+    except (OSError, UnicodeDecodeError):  # load_layout reports an unreadable file
+        ball = False
+    rows = reusable(library, load_ball(args.layout) if ball else load_layout(args.layout))
     if args.json:
         print_json(rows)
         return 0
@@ -610,7 +616,10 @@ def build_parser() -> argparse.ArgumentParser:
         "check", help="which subsystems of a labyrinth the library can supply by their rooms' fingerprints, and why not"
     )
     chk.add_argument("dir", help="a library directory")
-    chk.add_argument("layout", help="a rooms labyrinth file (or a layout file whose subsystems name rooms)")
+    chk.add_argument(
+        "layout",
+        help="a rooms labyrinth file (or a layout file whose subsystems name rooms), or a ball file built on one",
+    )
     chk.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     chk.set_defaults(func=cmd_library)
     return parser

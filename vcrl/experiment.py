@@ -271,11 +271,21 @@ def _resolve_ball(layout: str, user: dict, seed: int | None, delta: float | None
     if user.get("sb3") is not None:
         raise ConfigError("the sb3 section needs an sb3 trainer; the continuous labyrinth trains with ppo")
     env = {k: v for k, v in (user.get("env") or {}).items() if v is not None}
-    if env.get("observation", "state") != "state" or set(env) - {"observation"}:
+    observation = env.get("observation", "state")
+    if observation not in ("state", "local") or set(env) - {"observation"}:
         raise ConfigError(
             "the continuous labyrinth's policies observe the ball's state (position, target, velocity): "
-            "env observation must be state"
+            "env observation must be state, or local (room-relative, for task transfer)"
         )
+    if observation == "local":
+        from vcrl.envs.ball_local import ball_local_models
+
+        if not lab.layout.rooms:
+            raise ConfigError(
+                f"observation local needs a ball file whose layout is a rooms labyrinth (place: rooms on a grid); "
+                f"{lab.source}'s layout {lab.layout.name} is not one"
+            )
+        ball_local_models(lab)  # walls: cells, and every local model valid (BallError, one line)
     icrl = _loop_config({**defaults["loop"], **dict(user.get("loop") or {})}, seed, delta)
     if icrl.estimator != "rollouts":
         raise ConfigError("the continuous labyrinth has no tabular model: estimator must be rollouts")
@@ -295,7 +305,7 @@ def _resolve_ball(layout: str, user: dict, seed: int | None, delta: float | None
         "preset": preset,
         "layout": {"name": lab.name, "source": lab.source, "text": ball_text(lab), "kind": "ball"},
         "trainer": trainer,
-        "env": {"observation": "state"},
+        "env": {"observation": observation},
         "ppo": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(ppo).items()},
         "loop": asdict(icrl)
         | {"delta": icrl.delta if icrl.delta is not None else lab.layout.delta, "budget": icrl.total_budget},
@@ -314,7 +324,8 @@ def build(config: dict):
         from vcrl.envs.ball import ball_from_text
 
         lab = ball_from_text(config["layout"]["text"], config["layout"]["source"])
-        return BallBackend(lab, ppo), ICRLConfig(**config["loop"])
+        observation = (config.get("env") or {}).get("observation", "state")
+        return BallBackend(lab, ppo, observation=observation), ICRLConfig(**config["loop"])
     if config["layout"].get("kind") == "system":
         from vcrl.backends.tabular import tabular_backend
         from vcrl.envs.system import system_from_text

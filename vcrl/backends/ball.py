@@ -24,6 +24,13 @@ confidence accounted (`vcrl.verify.certify`).  What each number covers:
 
 The executed policy is the Gaussian's mean, clipped to [-1, 1]^2 (kind
 "greedy"); an untrained subsystem acts uniformly at random.
+
+With observation `local` (a ball file whose layout is a rooms labyrinth,
+task transfer), each subsystem trains and is estimated in its room's local
+model (`vcrl.envs.ball_local`), and its policy sees room-relative features
+wherever it runs, so that its bound carries over to any labyrinth where the
+room has the same fingerprint; composite rollouts and the end-to-end
+certificate run in the labyrinth itself.
 """
 
 from __future__ import annotations
@@ -34,8 +41,8 @@ from vcrl.jaxsetup import jax_defaults
 
 os.environ.update(jax_defaults())  # before JAX is imported: the CPU, and the compilation cache
 
-from collections.abc import Callable, Mapping
-from dataclasses import asdict
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass
 from functools import cache, cached_property
 from pathlib import Path
 from typing import Any
@@ -44,6 +51,7 @@ import numpy as np
 
 from vcrl.backends.trainers import JaxPPOTrainer
 from vcrl.envs.ball import BallLabyrinth
+from vcrl.envs.ball_local import BallLocalModel, ball_local_models
 from vcrl.envs.ball_sim import BallSim, Strata, features, outcome, sample_entries
 from vcrl.hlm.model import HLM
 from vcrl.hlm.planning import MetaPolicy
@@ -63,24 +71,25 @@ def ball_defaults() -> dict:
 
 
 class BallPPOTrainer(JaxPPOTrainer):
-    """vcrl's JAX PPO on `vcrl.envs.ball_jax` (MuJoCo through a callback), one policy per subsystem."""
+    """vcrl's JAX PPO on `vcrl.envs.ball_jax` (MuJoCo through a callback), one policy per subsystem; subsystem
+    `name` trains in world `worlds[where[name]]` (the labyrinth, or its room's local model)."""
 
-    def __init__(self, lab: BallLabyrinth, ppo: dict, sim: BallSim):
-        self.lab, self.ppo, self.sim = lab, dict(ppo), sim
+    def __init__(self, worlds: Sequence[BallLabyrinth], ppo: dict, sims: Sequence[BallSim], where: Mapping[str, int]):
+        self.worlds, self.ppo, self.sims, self.where = list(worlds), dict(ppo), list(sims), dict(where)
 
     @cached_property
     def algo(self):
         from vcrl.envs.ball_jax import functional_env
         from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig
 
-        reset, step, feats = functional_env(self.lab, self.sim)
+        reset, step, feats = functional_env(self.worlds, self.sims)
         return PPO(FunctionalEnv(reset, step, feats, action_dim=2), PPOConfig(**self.ppo))
 
     @cached_property
     def env_params(self) -> dict[str, Any]:
         from vcrl.envs.ball_jax import BallParams
 
-        return {c.name: BallParams.of(self.lab, c.name) for c in self.lab.subsystems}
+        return {name: BallParams.of(self.worlds[w], name, w) for name, w in self.where.items()}
 
     def mean_actions(self, state, obs: np.ndarray) -> np.ndarray:
         """The policy's mean action for each observation, clipped to [-1, 1]^2 (batches padded to powers of 2,
@@ -101,18 +110,62 @@ def _mean_fn(algo):
     return jax.jit(lambda params, x: jnp.clip(net.apply(params, x)[0][0], -1.0, 1.0))
 
 
+@dataclass(frozen=True, eq=False)
+class _World:
+    """Where episodes roll: a labyrinth, its simulator, and per subsystem index the labyrinth its policy's
+    features are computed in with the offset of that frame (global = frame position + offset)."""
+
+    lab: BallLabyrinth
+    sim: BallSim
+    frames: tuple[tuple[BallLabyrinth, np.ndarray], ...]
+
+
+OBSERVATIONS = ("state", "local")
+
+
 class BallBackend:
     """ICRL's view of the continuous labyrinth (see the module docstring)."""
 
     capabilities: frozenset = frozenset()
     policy_suffix = ".npz"
 
-    def __init__(self, lab: BallLabyrinth, ppo: Mapping | None = None, strata: Strata | None = None):
-        self.lab, self.spec = lab, lab.spec()
+    def __init__(
+        self,
+        lab: BallLabyrinth,
+        ppo: Mapping | None = None,
+        strata: Strata | None = None,
+        observation: str = "state",
+    ):
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"unknown observation {observation!r} for the continuous labyrinth: state or local")
+        self.lab, self.spec, self.observation = lab, lab.spec(), observation
         self.sim = BallSim(lab)
         self.strata = strata or Strata()
-        self.trainer = BallPPOTrainer(lab, {**ball_defaults()["ppo"], **dict(ppo or {})}, self.sim)
+        self.local: dict[str, BallLocalModel] = ball_local_models(lab) if observation == "local" else {}
+        ppo = {**ball_defaults()["ppo"], **dict(ppo or {})}
+        zero = np.zeros(2)
+        if self.local:
+            models = [self.local[c.name] for c in lab.subsystems]
+            self._local_worlds = {m.name: _World(m.lab, BallSim(m.lab), ((m.lab, zero),)) for m in models}
+            self._full = _World(lab, self.sim, tuple((m.lab, np.asarray(m.offset)) for m in models))
+            worlds = [self._local_worlds[m.name] for m in models]
+            self.trainer = BallPPOTrainer(
+                [w.lab for w in worlds], ppo, [w.sim for w in worlds], {m.name: k for k, m in enumerate(models)}
+            )
+        else:
+            self._local_worlds = {}
+            self._full = _World(lab, self.sim, tuple((lab, zero) for _ in lab.subsystems))
+            self.trainer = BallPPOTrainer([lab], ppo, [self.sim], {c.name: 0 for c in lab.subsystems})
         self._index = {c.name: k for k, c in enumerate(lab.subsystems)}
+
+    @property
+    def layout(self):
+        """The discrete layout the labyrinth is built on (its rooms, for task transfer)."""
+        return self.lab.layout
+
+    def local_model(self, name: str) -> BallLocalModel:
+        """Subsystem `name`'s room-local model (observation local only)."""
+        return self.local[name]
 
     # -- training ---------------------------------------------------------------------------
 
@@ -133,14 +186,17 @@ class BallBackend:
         on_exit: Callable[[int, str], int | bool],
         rng: np.random.Generator,
         record: bool = False,
+        world: _World | None = None,
     ) -> tuple[np.ndarray, int, list | None]:
-        """Episodes in lockstep from (pos, vel), episode i running subsystem index `first[i]`.
+        """Episodes in lockstep from (pos, vel), episode i running subsystem index `first[i]` (of `world`, by
+        default the labyrinth itself).
 
         When the running subsystem reaches its exit point x, `on_exit(i, x)` gives the next subsystem's index,
         or True (success) / False (failure) to end the episode.  Lava and T_c end it as failures.  Returns
         (success per episode, decisions taken, and with `record` each episode's segments: lists of
         (subsystem name, positions) and its outcome)."""
-        lab, subs = self.lab, self.lab.subsystems
+        world = world or self._full
+        lab, subs = world.lab, world.lab.subsystems
         n = len(pos)
         pos, vel = pos.astype(np.float64).copy(), vel.astype(np.float64).copy()
         cur = np.asarray(first, dtype=np.int64).copy()
@@ -162,8 +218,10 @@ class BallBackend:
                 if st is None:
                     action[sel] = rng.uniform(-1.0, 1.0, size=(len(rows), 2))
                 else:
-                    action[sel] = self.trainer.mean_actions(st, features(lab, pos[rows], vel[rows], exits[k]))
-            pos_k, vel_k = self.sim.advance(pos[idx], vel[idx], action)
+                    frame, off = world.frames[k]
+                    obs = features(frame, pos[rows] - off, vel[rows], exits[k] - off)
+                    action[sel] = self.trainer.mean_actions(st, obs)
+            pos_k, vel_k = world.sim.advance(pos[idx], vel[idx], action)
             result = outcome(lab, pos_k, vel_k, exits[cur[idx]])  # counts only: no reward shaping here
             pos[idx], vel[idx] = pos_k[:, -1], vel_k[:, -1]
             t[idx] += 1
@@ -192,20 +250,24 @@ class BallBackend:
             ]
         return success, steps, episodes
 
-    def _entries(self, rng: np.random.Generator, n: int, point: str, stratified: bool):
+    def _entries(self, rng: np.random.Generator, n: int, xy, stratified: bool):
         c = self.lab.entry
-        return sample_entries(rng, n, self.lab.points[point], c.radius, c.speed, self.strata if stratified else None)
+        return sample_entries(rng, n, xy, c.radius, c.speed, self.strata if stratified else None)
 
     # -- verification --------------------------------------------------------------------------
 
     def estimate(self, name: str, state, n_rollouts: int, confidence: float, seed: int) -> Estimate:
         """Rollouts from the stratified entry distribution of `name` (`n_rollouts` rounded up to a multiple of the
-        number of strata, so that every stratum gets as many); the bound covers that distribution."""
+        number of strata, so that every stratum gets as many); the bound covers that distribution.  With
+        observation local they roll in the room's local model, whose success is at most the labyrinth's."""
         rng = np.random.default_rng([seed, 2])
         n = -(-max(int(n_rollouts), 1) // self.strata.n) * self.strata.n
-        pos, vel = self._entries(rng, n, self.lab.subsystem(name).entry, stratified=True)
-        first = np.full(n, self._index[name])
-        ok, steps, _ = self.run(pos, vel, first, {name: state} if state is not None else {}, lambda *_: True, rng)
+        world = self._local_worlds.get(name) or self._full
+        first = np.full(n, 0 if name in self._local_worlds else self._index[name])
+        point = world.lab.subsystems[int(first[0])].entry
+        pos, vel = self._entries(rng, n, world.lab.points[point], stratified=True)
+        states = {name: state} if state is not None else {}
+        ok, steps, _ = self.run(pos, vel, first, states, lambda *_: True, rng, world=world)
         return estimate_from_counts([int(ok.sum())], [n], confidence, steps)
 
     def _composite(
@@ -225,7 +287,7 @@ class BallBackend:
             k = meta_policy.draw(s, rng.random())
             return False if k is None else self._index[hlm.names[k]]
 
-        pos, vel = self._entries(rng, n, self.lab.start, stratified=False)
+        pos, vel = self._entries(rng, n, self.lab.points[self.lab.start], stratified=False)
         firsts = [choose(i, self.lab.start) for i in range(n)]
         live = np.array([not isinstance(f, bool) for f in firsts])
         success = np.array([f is True for f in firsts])
@@ -277,6 +339,7 @@ class BallBackend:
     def config(self) -> dict:
         return {
             "trainer": "ppo",
+            "observation": self.observation,
             "ppo": self.trainer.config(),
             "strata": asdict(self.strata),
             "policy": self.policy,

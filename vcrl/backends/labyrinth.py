@@ -88,6 +88,12 @@ class LabyrinthBackend(TabularBackend):
             chosen = PPOTrainer(self.layout, mdp, ppo, observation, pixel_config)
         super().__init__(mdp, spec, chosen)
 
+    def local_model(self, name: str):
+        """Subsystem `name`'s room-local model (`vcrl.envs.rooms.LocalModel`; observation local only)."""
+        if not isinstance(self.trainer, LocalPPOTrainer | LocalOracleTrainer):
+            raise ValueError(f"subsystem {name} has no local model: observation local trains in them")
+        return self.trainer.local[name]
+
     def config(self) -> dict:
         section = "sb3" if isinstance(self.trainer, SB3LabyrinthTrainer) else "ppo"
         return {

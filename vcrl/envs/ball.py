@@ -15,6 +15,7 @@ experiments:
       damping: 0.5             # rolling friction: a viscous force -damping * velocity, N s/m
       force: 1.0               # the force's bound, N (the paper: magnitude <= 1 N)
       action: disc             # disc: force * a / max(1, |a|) (the paper); box: force * a per component (Unity, force 3)
+      walls: merged            # merged: runs of wall cells as rectangles; cells: one box per wall cell (rooms)
     entry: {radius: 0.5, speed: 0.5}   # entry states: uniform within 0.5 m of the entry point, speed <= 0.5 m/s
     exit: {radius: 0.5, speed: 0.5}    # success: within 0.5 m of the exit point at a speed <= 0.5 m/s
     reward: {progress: 0.3, brake: 1.0}   # the training reward (`Reward`; the default is the paper's)
@@ -23,8 +24,10 @@ experiments:
 
 Geometry: map cell (i, j) (column i, row j) is the square [i s, (i+1) s] x
 [-(j+1) s, -j s] of the floor plane, s = `cell`, so the map reads the same
-from above with y pointing north.  Walls become boxes (runs of wall cells
-merged into rectangles), lava cells become regions that end an episode as a
+from above with y pointing north.  Walls become boxes (`walls: merged`: runs
+of wall cells merged into rectangles; `walls: cells`: one box per wall cell,
+so that the boxes near a room are the same wherever the room is placed,
+which task transfer needs, `vcrl.envs.ball_local`), lava cells become regions that end an episode as a
 failure once the ball's centre is in one at any physics step, and each
 subsystem's entry and exit are the centres of its layout entry and exit
 cells (the goal: the G cell).  Entry and exit conditions are discs of the
@@ -55,6 +58,7 @@ from vcrl import yamlio
 from vcrl.envs.layout import Layout, LayoutError, load_layout
 
 ACTIONS = ("disc", "box")
+WALLS = ("merged", "cells")
 _TOP = {"name", "description", "layout", "physics", "entry", "exit", "reward", "horizon", "task_horizon"}
 
 
@@ -75,6 +79,7 @@ class Physics:
     force: float = 1.0
     action: str = "disc"
     wall_height: float = 0.5
+    walls: str = "merged"
 
     @property
     def decision_time(self) -> float:
@@ -138,6 +143,9 @@ class BallLabyrinth:
     reward: Reward = Reward()
     source: str = ""
     text: str = field(default="", repr=False)  # the ball file as read (recorded by runs)
+    # rectangles (x0, y0, x1, y1), m: an episode also fails once the ball's centre is within its radius of one
+    # (a room's local model, `vcrl.envs.ball_local`; a ball file has none)
+    guards: tuple[tuple[float, float, float, float], ...] = ()
 
     @property
     def size(self) -> tuple[float, float]:
@@ -170,14 +178,26 @@ class BallLabyrinth:
         return np.floor(p[..., 0] / s).astype(np.int64), np.floor(-p[..., 1] / s).astype(np.int64)
 
     def in_lava(self, xy) -> np.ndarray:
-        """Whether each position's ball centre lies on a lava cell (outside the map counts as lava)."""
+        """Whether each position's ball centre lies on a lava cell (outside the map counts as lava) or within the
+        ball's radius of a guard."""
         i, j = self.cell_of(xy)
         h, w = self.lava_mask.shape
         inside = (i >= 0) & (i < w) & (j >= 0) & (j < h)
-        return ~inside | self.lava_mask[np.clip(j, 0, h - 1), np.clip(i, 0, w - 1)]
+        out = ~inside | self.lava_mask[np.clip(j, 0, h - 1), np.clip(i, 0, w - 1)]
+        if self.guards:
+            p = np.asarray(xy, dtype=np.float64)
+            r2 = self.physics.radius**2
+            for x0, y0, x1, y1 in self.guards:
+                dx = np.maximum(np.maximum(x0 - p[..., 0], 0.0), p[..., 0] - x1)
+                dy = np.maximum(np.maximum(y0 - p[..., 1], 0.0), p[..., 1] - y1)
+                out = out | (dx * dx + dy * dy <= r2)
+        return out
 
     def wall_rects(self) -> list[tuple[float, float, float, float]]:
-        """Walls as (x0, y0, x1, y1) rectangles in metres: row runs merged with identical runs below them."""
+        """Walls as (x0, y0, x1, y1) rectangles in metres: row runs merged with identical runs below them
+        (`walls: merged`), or one per wall cell (`walls: cells`)."""
+        if self.physics.walls == "cells":
+            return [self._rect((i, j, i, j)) for j, i in zip(*np.nonzero(self.wall_mask), strict=True)]
         return [self._rect(r) for r in _merge_runs(self.wall_mask)]
 
     def lava_rects(self) -> list[tuple[float, float, float, float]]:
@@ -247,9 +267,10 @@ def _section(data: Any, cls, source: str, what: str):
         if f.name not in data:
             continue
         v = data[f.name]
-        if f.name == "action":
-            if v not in ACTIONS:
-                raise BallError(f"{source}: {what} action must be one of {', '.join(ACTIONS)}, got {v!r}")
+        if f.name in ("action", "walls"):
+            choices = ACTIONS if f.name == "action" else WALLS
+            if v not in choices:
+                raise BallError(f"{source}: {what} {f.name} must be one of {', '.join(choices)}, got {v!r}")
         elif f.name == "damping":
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 raise BallError(f"{source}: {what} damping must be a number >= 0, got {v!r}")
@@ -343,6 +364,7 @@ def _check_regions(lab: BallLabyrinth, source: str) -> None:
     """Every entry and exit disc must keep the ball clear of walls, and its centre off lava."""
     r = lab.physics.radius
     walls, lava = lab.wall_rects(), lab.lava_rects()
+    guards = [(x0 - r, y0 - r, x1 + r, y1 + r) for x0, y0, x1, y1 in lab.guards]
     used: dict[str, str] = {}
     for c in lab.subsystems:
         used.setdefault(c.entry, f"{c.name}'s entry")
@@ -357,7 +379,7 @@ def _check_regions(lab: BallLabyrinth, source: str) -> None:
                     f"{source}: {what} region (point {name} at ({x:g}, {y:g}) m, radius {rad:g} m) overlaps a wall "
                     f"for a ball of radius {r:g} m: make the cell larger or the radius smaller"
                 )
-        for x0, y0, x1, y1 in lava:
+        for x0, y0, x1, y1 in lava + guards:
             if _distance_to_rect(x, y, x0, y0, x1, y1) < rad - 1e-9:
                 raise BallError(f"{source}: {what} region (point {name} at ({x:g}, {y:g}) m) overlaps lava")
 

@@ -193,7 +193,8 @@ def _geodesic_field(lab: BallLabyrinth, target: tuple[float, float]) -> tuple[np
     gx, gy = np.meshgrid(xs, ys)
     free = np.ones(gx.shape, dtype=bool)
     r = lab.physics.radius + GEODESIC_CLEARANCE * lab.physics.cell  # the ball, and a margin to steer by
-    for rects, grow in ((lab.wall_rects(), r), (lab.lava_rects(), GEODESIC_CLEARANCE * lab.physics.cell)):
+    clear = GEODESIC_CLEARANCE * lab.physics.cell
+    for rects, grow in ((lab.wall_rects(), r), (lab.lava_rects(), clear), (lab.guards, r + clear)):
         for x0, y0, x1, y1 in rects:
             free &= ~((gx > x0 - grow) & (gx < x1 + grow) & (gy > y0 - grow) & (gy < y1 + grow))
     ti, tj = min(int(target[0] / res), w - 1), min(int(-target[1] / res), h - 1)

@@ -496,6 +496,10 @@ class LocalModel:
         text = json.dumps(self.describe(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
 
+    def difference(self, theirs: Mapping) -> str:
+        """The first difference between this local model and another's `describe()`, in words."""
+        return fingerprint_difference(self.describe(), theirs)
+
 
 def local_model(layout: Layout, name: str) -> LocalModel:
     """The local model of subsystem `name` of a rooms labyrinth (LayoutError if it names no room)."""

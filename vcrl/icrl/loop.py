@@ -33,7 +33,10 @@ stands in an attempt while its subsystem is not trained again; the alpha of
 every inherited certificate is charged to the run from the start, and the
 attempts share only alpha - that (so the run's confidence is still
 1 - alpha).  An attempt whose route stands wholly on inherited certificates
-draws no rollouts and spends no alpha.
+draws no rollouts and spends no alpha, unless entry sets are sampled (the
+continuous labyrinth): there the end-to-end certificate is drawn afresh in
+every attempt, and the inherited bounds enter only the HLM bound reported
+beside it, which holds for the sampled entry distributions.
 
 The run ends `infeasible` when no route can reach 1 - delta under the caps
 (the reason says, for each blocking cap, whether it is sigma* or a budget
@@ -215,7 +218,6 @@ class ICRL:
         finite = Capability.FINITE_ENTRY in be.capabilities
         # library bounds (task transfer) keep their own alpha, charged to this run: its attempts share the rest
         inherited = {n: v for n in route if (v := state.inherits(n)) is not None}
-        assert finite or not state.inherited, "library bounds are per entry state (finite entry sets only)"
         fresh = [n for n in route if n not in inherited]
         alpha_j = attempt_alpha(cfg.alpha - state.alpha_inherited, j) if fresh or not finite else 0.0
         e2e_alpha = 0.0 if finite else alpha_j / 2  # the end-to-end certificate grants; the HLM bound is reported
@@ -387,6 +389,8 @@ class ICRL:
                         else f"from library certificates of {', '.join(lib)}"
                         + (" and fresh rollouts" if len(lib) < len(last["subsystems"]) else "")
                     )
+                    if "end_to_end" in last and lib:  # sampled entry sets: the end-to-end rollouts grant it
+                        how = f"on fresh end-to-end rollouts (the HLM bound beside it uses library certificates of {', '.join(lib)})"
                     state.status = "satisfied"
                     state.reason = (
                         f"certified {how} at attempt {state.attempts}: the guaranteed success reaches "

@@ -363,9 +363,14 @@ def plot_schedule(
 
 
 def config_layout(config: Mapping | Layout) -> Layout:
-    """The layout of a run's config.yaml (its recorded layout text), or a `Layout` as is."""
+    """The layout of a run's config.yaml (its recorded layout text; a ball file's discrete layout), or a `Layout`
+    as is."""
     if isinstance(config, Layout):
         return config
+    if config["layout"].get("kind") == "ball":  # the continuous labyrinth: the layout it is built on
+        from vcrl.envs.ball import ball_from_text
+
+        return ball_from_text(config["layout"]["text"], config["layout"]["source"]).layout
     return layout_from_dict(yamlio.load(config["layout"]["text"]), source=config["layout"]["source"])
 
 

@@ -6,7 +6,8 @@
 An entry is keyed by the subsystem's identity `room/entry-exit` and holds:
 the policy file and its sha256; the certified `bound` on the room's local
 success, with its `basis` and `alpha`; the rollout `estimate`; the training
-`steps`; the `capability` bound (inf sigma* on the local model); where it
+`steps`; the `capability` bound (inf sigma* on the local model, or null in
+the continuous labyrinth, which has no tabular model); where it
 was trained; the trainer settings; and the room's local `fingerprint` with
 the `local_model` description it hashes (so that a mismatch can be
 explained).  Basis "exact": the bound is exact on the local model for the
@@ -59,7 +60,7 @@ class LibraryEntry:
     alpha: float
     estimate: float
     steps: int
-    capability: float
+    capability: float | None  # inf sigma* on the local model; None without a tabular model (continuous)
     trained_in: str
     trained_order: int  # the labyrinth's place in its sequence (1 = first)
     trainer: Mapping[str, Any]  # trainer name, observation and its settings: a policy loads only into the same
@@ -117,7 +118,7 @@ _TYPES: dict[str, tuple[type, ...]] = {
     "alpha": (int, float),
     "estimate": (int, float),
     "steps": (int,),
-    "capability": (int, float),
+    "capability": (int, float, type(None)),
     "trained_in": (str,),
     "trained_order": (int,),
     "trainer": (Mapping,),

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from vcrl import jsonio, yamlio
@@ -104,23 +105,41 @@ def trainer_settings(backend) -> dict:
     return {"trainer": backend.trainer.name, "observation": backend.observation, "ppo": backend.trainer.config()}
 
 
-def local_bound(backend, name: str, policy) -> tuple[float, float]:
-    """(inf_s sigma on the local model, inf_s sigma* on the local model) of subsystem `name`'s policy."""
+def local_bound(backend, name: str, policy) -> tuple[float | None, float | None]:
+    """(inf_s sigma on the local model, inf_s sigma* on the local model) of subsystem `name`'s policy, exact;
+    (None, None) where the backend has no tabular model (the continuous labyrinth)."""
+    from vcrl.icrl import Capability
     from vcrl.spec import Subsystem
     from vcrl.verify import optimal_subsystem_success, subsystem_success
 
-    m = backend.trainer.local[name]
+    if Capability.EXACT not in backend.capabilities:
+        return None, None
+    m = backend.local_model(name)
     sub = Subsystem(name, m.entry, m.exit, m.horizon)
     value = subsystem_success(m.mdp, sub, backend.trainer.local_table(name, policy)).infimum
     return float(value), float(optimal_subsystem_success(m.mdp, sub).infimum)
 
 
-def reusable(library: Library, layout) -> dict[str, dict]:
-    """Per subsystem of `layout`, whether the library has it with the same local fingerprint (`vcrl library
-    check`; `adopt` also requires the same trainer settings): {reusable, bound, basis, trained_in} or
-    {reusable: False, reason}."""
+def local_models_of(world) -> Callable[[str], Any]:
+    """Subsystem name -> its room's local model, for a rooms `Layout` (`vcrl.envs.rooms.local_model`) or a
+    ball labyrinth built on one (`vcrl.envs.ball_local.ball_local_model`)."""
+    from vcrl.envs.ball import BallLabyrinth
+
+    if isinstance(world, BallLabyrinth):
+        from vcrl.envs.ball_local import ball_local_model
+
+        return lambda name: ball_local_model(world, name)
     from vcrl.envs.rooms import local_model
 
+    return lambda name: local_model(world, name)
+
+
+def reusable(library: Library, world) -> dict[str, dict]:
+    """Per subsystem of `world` (a rooms `Layout`, or a ball labyrinth on one), whether the library has it with
+    the same local fingerprint (`vcrl library check`; `adopt` also requires the same trainer settings):
+    {reusable, bound, basis, trained_in} or {reusable: False, reason}."""
+    layout = getattr(world, "layout", world)  # a ball labyrinth's discrete layout names its rooms
+    local_of = local_models_of(world)
     rows: dict[str, dict] = {}
     for c in layout.subsystems:
         ref = layout.room(c.name)
@@ -129,7 +148,7 @@ def reusable(library: Library, layout) -> dict[str, dict]:
             absent = "names no room" if ref is None else f"{ref.key} is not in the library"
             rows[c.name] = {"reusable": False, "reason": absent}
             continue
-        why = local_mismatch(entry, local_model(layout, c.name))
+        why = local_mismatch(entry, local_of(c.name))
         if why is None:
             rows[c.name] = {
                 "reusable": True,
@@ -143,12 +162,11 @@ def reusable(library: Library, layout) -> dict[str, dict]:
 
 
 def local_mismatch(entry: LibraryEntry, local) -> str | None:
-    """Why a library entry's room dynamics are not those of `local` (a `LocalModel`), or None when they are."""
-    from vcrl.envs.rooms import fingerprint_difference
-
+    """Why a library entry's room dynamics are not those of `local` (a `LocalModel` or `BallLocalModel`), or
+    None when they are."""
     if entry.fingerprint == local.fingerprint:
         return None
-    why = fingerprint_difference(local.describe(), entry.local_model)
+    why = local.difference(entry.local_model)
     return (
         f"the room's local dynamics differ from {entry.trained_in}'s "
         f"(fingerprint {local.fingerprint[:12]} here, {entry.fingerprint[:12]} there: {why})"
@@ -162,9 +180,13 @@ def adopt(library: Library, backend, loop, state) -> tuple[dict[str, dict], dict
     whatever the entry's basis; it is at least the library's exact bound (checked: a violation is a bug).
     Rollouts runs take only final certifications (basis rollouts), plan with their bound, and charge their
     alpha to the run (`LoopState.inherited`); an entry whose alpha would leave the run none of its own is
-    refused.  Returns (reused: name -> what was checked, refused: name -> reason, policies: name -> policy)."""
+    refused.  Without a tabular model (the continuous labyrinth) nothing is re-verified: the library bound is
+    the planning value, and the run's guarantee comes from its own end-to-end rollouts.  Returns (reused:
+    name -> what was checked, refused: name -> reason, policies: name -> policy)."""
+    from vcrl.icrl import Capability
     from vcrl.verify import subsystem_success
 
+    exact_model = Capability.EXACT in backend.capabilities
     settings = trainer_settings(backend)
     statistical = loop.statistical
     reused: dict[str, dict] = {}
@@ -175,7 +197,7 @@ def adopt(library: Library, backend, loop, state) -> tuple[dict[str, dict], dict
         entry = library.get(ref.key) if ref is not None else None
         if entry is None:
             continue
-        local = backend.trainer.local[c.name]
+        local = backend.local_model(c.name)
         if jsonio.dumps(entry.trainer) != jsonio.dumps(settings):
             refused[c.name] = f"{ref.key} was trained with other trainer settings ({entry.trained_in})"
             continue
@@ -197,9 +219,10 @@ def adopt(library: Library, backend, loop, state) -> tuple[dict[str, dict], dict
             raise LibraryError(
                 f"library entry {ref.key}: its policy holds {backend.steps(policy)} steps, not {entry.steps}"
             )
-        exact = subsystem_success(backend.mdp, c, backend.table(c.name, policy))
-        if entry.basis == "exact":
+        exact = subsystem_success(backend.mdp, c, backend.table(c.name, policy)) if exact_model else None
+        if exact is not None and entry.basis == "exact":
             bound_here, _ = local_bound(backend, c.name, policy)
+            assert bound_here is not None, "an exact model verifies the local model too"
             if abs(bound_here - entry.bound) > 1e-9 or exact.infimum < entry.bound - 1e-9:
                 raise TransferError(
                     f"{ref.key}: re-verification contradicts the library (local {bound_here:.12g}, exact here "
@@ -207,8 +230,9 @@ def adopt(library: Library, backend, loop, state) -> tuple[dict[str, dict], dict
                 )
         rec = state.subsystems[c.name]
         rec.steps, rec.estimate = entry.steps, entry.estimate
-        rec.exact, rec.exact_mean = exact.infimum, exact.mean
-        rec.lower_bound = entry.bound if statistical else exact.infimum
+        if exact is not None:
+            rec.exact, rec.exact_mean = exact.infimum, exact.mean
+        rec.lower_bound = entry.bound if statistical or exact is None else exact.infimum
         rec.capped = entry.steps >= loop.config.n_max
         loop.policies[c.name] = policies[c.name] = policy
         state.inherited[c.name] = {
@@ -216,7 +240,7 @@ def adopt(library: Library, backend, loop, state) -> tuple[dict[str, dict], dict
             "steps": entry.steps,
             "trained_in": entry.trained_in,
             "basis": entry.basis if statistical else "exact",
-            "bound": entry.bound if statistical else exact.infimum,
+            "bound": entry.bound if statistical or exact is None else exact.infimum,
             "alpha": entry.alpha if statistical else 0.0,
             "certificate": dict(entry.certificate) if statistical and entry.certificate else None,
         }
@@ -227,7 +251,7 @@ def adopt(library: Library, backend, loop, state) -> tuple[dict[str, dict], dict
             "basis": entry.basis,
             "library_bound": entry.bound,
             "alpha": entry.alpha,
-            "exact_here": exact.infimum,
+            "exact_here": None if exact is None else exact.infimum,
             "steps": entry.steps,
             "fingerprint": entry.fingerprint,
         }
@@ -246,7 +270,7 @@ def update_library(
     settings = trainer_settings(backend)
     final: dict[str, dict] = {}
     if loop.statistical:
-        attempts = [a for r in state.history for a in r.get("certifications", [])]
+        attempts = _attempts(state)
         passing = [a for a in attempts if a["passed"]]
         final = {n: d for n, d in passing[-1]["subsystems"].items() if "inherited" not in d} if passing else {}
         # the alpha a stored bound carries: the shares of *every* attempt that certified the subsystem afresh in
@@ -269,10 +293,12 @@ def update_library(
             continue  # trained, but no final certification of it: a working estimate never enters the library
         ref = backend.layout.room(c.name)
         local_exact, capability = local_bound(backend, c.name, policy)
-        local = backend.trainer.local[c.name]
+        local = backend.local_model(c.name)
         certificate = None
-        bound, alpha, basis = local_exact, 0.0, "exact"
-        if loop.statistical:
+        bound, alpha, basis = local_exact or 0.0, 0.0, "exact"
+        if not loop.statistical:
+            assert local_exact is not None, "an exact run has a tabular model"
+        else:
             cert = SubsystemCertificate.from_dict(final[c.name])
             certificate = cert.to_dict() | {k: final[c.name][k] for k in ("rollouts_per_state", "steps")}
             bound, alpha, basis = cert.bound, min(1.0, charged[c.name]), "rollouts"
@@ -431,7 +457,13 @@ def run_transfer(
                 "status": None,
                 "reused_available": reused,
                 "refused": refused,
-                "planned_before_steps": {"value": plan.value, "route": list(plan.path), "environment_steps": 0},
+                "planned_before_steps": {
+                    "value": plan.value,
+                    "route": list(plan.path),
+                    "environment_steps": 0,
+                    # the paper's prediction: the library's point estimates along the planned route
+                    "predicted": float(np.prod([state.subsystems[n].estimate for n in plan.path])),
+                },
             }
             rows[k - 1 : k] = [row]
             _write_record(out, record)  # first: a run directory without a row is never left behind
@@ -463,6 +495,10 @@ def run_transfer(
                 "exact_success": last.get("exact_success"),
                 "empirical_success": last.get("empirical_success"),
                 "wall_time_s": state.elapsed_s,
+                # sampled entry sets (the continuous labyrinth): the fresh composite rollouts that granted it
+                "end_to_end": next(
+                    (a["end_to_end"] for a in _attempts(state) if a["passed"] and "end_to_end" in a), None
+                ),
                 "library_added": added,
                 "trained_in": {
                     n: (state.inherited[n]["trained_in"] if n in adopted and n not in trained else label) for n in route
@@ -472,6 +508,10 @@ def run_transfer(
         _write_record(out, record)
         emit({"event": "transfer_done", "labyrinth": label, "row": row})
     return record
+
+
+def _attempts(state) -> list[dict]:
+    return [a for r in state.history for a in r.get("certifications", [])]
 
 
 def open_record(out: str | Path) -> dict:

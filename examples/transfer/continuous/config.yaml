@@ -1,0 +1,3 @@
+# The run configuration of every labyrinth of the continuous transfer sequence: room-relative policies
+# (observation local); the loop and PPO settings are the continuous labyrinth's (vcrl/data/ball-defaults.yaml).
+env: {observation: local}
