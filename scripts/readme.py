@@ -295,6 +295,32 @@ def block_ball() -> str:
     return "\n".join(lines) + "\n"
 
 
+def block_ball_transfer() -> str:
+    """Task transfer in the continuous labyrinth over seeds, from ball-transfer.md."""
+    path = RESULTS / "ball-transfer.md"
+    per_lab, overall = md_tables(path)[1:3]
+    rows = "\n".join(
+        f"| {r['labyrinth']} | {r['satisfied'].replace(' ', '')} | {r['trained (median)']} | {r['reused (median)']} | "
+        f"{r['training steps: median / max']} | {r['guaranteed: min']} | "
+        f"{r['prediction in CI (planned on library bounds)']} |"
+        for r in per_lab
+    )
+    seeds = quantity(overall, "seeds")
+    total = quantity(overall, "training steps of the sequence: median / max")
+    wall = quantity(overall, "wall time s (whole process): median / max").split(" / ")[0]
+    cpu = re.search(r", on (.+?) \(\d+ cores", path.read_text())
+    return (
+        f"Over seeds {seeds} (`benchmarks/results/ball-transfer.md`; median {total.split(' / ')[0]} training steps "
+        f"for the whole sequence, max {total.split(' / ')[1]}, median {wall} s per sequence on "
+        f"{cpu.group(1) if cpu else 'the benchmark machine'}, 2 cores; 'guaranteed' is the end-to-end bound at "
+        "confidence 0.95, 'prediction in CI' counts the seeds whose prediction before any step lies in the two-sided "
+        "95% interval of the fresh end-to-end rollouts, where the route was planned on library bounds alone):\n\n"
+        "| labyrinth | satisfied | trained | reused | training steps: median / max | guaranteed: min | "
+        "prediction in CI |\n"
+        "|---|---:|---:|---:|---:|---:|---:|\n" + rows + "\n"
+    )
+
+
 def block_sb3() -> str:
     """SB3's PPO beside vcrl's JAX PPO on the labyrinth, from sb3-icrl.md."""
     per_run, medians = md_tables(RESULTS / "sb3-icrl.md")[:2]
@@ -433,6 +459,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "dynamic": block_dynamic,
     "transfer": block_transfer,
     "transfer-coverage": block_transfer_coverage,
+    "ball-transfer": block_ball_transfer,
     "startup": block_startup,
     "sb3": block_sb3,
     "ball": block_ball,

@@ -321,3 +321,28 @@ def test_library_check_refuses_a_room_changed_by_one_lava_cell(shifted, tmp_path
     assert json.loads(stdout)["hall.w-s"]["reusable"] is False
     rc, stdout, _ = main_inprocess("library", "list", out / "library")
     assert rc == 0 and "hall/w-s" in stdout
+
+
+def test_adopt_refuses_the_changed_room_loads_the_rest_and_charges_their_alpha(shifted, tmp_path):
+    from vcrl import experiment
+    from vcrl.icrl import ICRL
+    from vcrl.transfer.sequence import adopt
+
+    out, _, d = shifted
+    before = {p: p.read_bytes() for p in sorted((out / "library").rglob("*")) if p.is_file()}
+    changed = _copy_with(tmp_path, "hall", (4, 4), "L")
+    config = experiment.resolve(str(changed), experiment.load_config(d / "config.yaml"), 0, None)
+    be, icrl_cfg = experiment.build(config)
+    loop = ICRL(be, icrl_cfg, None)
+    state = loop.initial_state()
+    lib = Library.open(out / "library")
+    reused, refused, policies = adopt(lib, be, loop, state)
+    assert set(refused) == {"hall.w-s"} and "local cell (5, 5)" in refused["hall.w-s"]
+    assert set(reused) == set(policies) == {"start.start-e", "goal.n-goal"}
+    assert "hall.w-s" not in loop.policies and state.subsystems["hall.w-s"].steps == 0
+    for n in reused:
+        entry = lib.get(n.replace(".", "/"))
+        assert state.subsystems[n].lower_bound == entry.bound  # the planning value: the library's bound
+        assert state.subsystems[n].exact is None  # nothing is exact without a tabular model
+    assert state.alpha_inherited == pytest.approx(sum(lib.get(n.replace(".", "/")).alpha for n in reused))
+    assert {p: p.read_bytes() for p in sorted((out / "library").rglob("*")) if p.is_file()} == before

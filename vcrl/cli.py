@@ -537,7 +537,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--observation",
         choices=["index", "xyd", "pixels", "local"],
         help="network input (pixels: egocentric images, Nature CNN; local: a rooms labyrinth's room-local state, "
-        "each subsystem trained in its room alone, as task transfer needs)",
+        "each subsystem trained in its room alone, as task transfer needs; for a ball file built on a rooms "
+        "labyrinth, the ball relative to its room, trained in the room's local model)",
     )
     run.add_argument(
         "--tile-size",

@@ -40,6 +40,7 @@ import yaml
 
 from vcrl import __version__, jsonio, yamlio
 from vcrl.atomic import write_atomic
+from vcrl.icrl.schedule import SCHEDULES
 
 #: The version of the run records' layout; bumped on any change a reader must know about.
 RUN_SCHEMA_VERSION = 2
@@ -322,14 +323,14 @@ _ITERATION = _Fields(
         "planned_success": _PROB,
         "certifications": _List(_ATTEMPT),
     },
-    {"guaranteed_route": _ROUTE},
+    {"guaranteed_route": _ROUTE, "caps": _one_of("soft", "hard")},
 )
 _STATE = _Fields(
     {
         "iteration": _COUNT,
         "total_steps": _COUNT,
         "estimation_steps": _COUNT,
-        "subsystems": _Mapping(_Fields(_SUBSYSTEM)),
+        "subsystems": _Mapping(_Fields(_SUBSYSTEM, {"curve": _List(_PROB)})),
         "history": _List(_ITERATION),
         "status": _OrNull(_one_of("satisfied", "infeasible", "budget_exhausted")),
         "reason": _OrNull(_string),
@@ -426,7 +427,13 @@ _CONFIG = _Fields(
                 "seed": _COUNT,
                 "certify_margin": _CONFIDENCE,
                 "max_certifications": _POSITIVE,
-            }
+            },
+            {
+                "schedule": _one_of(*SCHEDULES),
+                "headroom": _number(0.0),
+                "stall_trainings": _POSITIVE,
+                "stall_epsilon": _CONFIDENCE,
+            },
         ),
     },
     {"sb3": _Mapping()},  # an sb3:ALGORITHM trainer's hyperparameters: checked where the run is rebuilt

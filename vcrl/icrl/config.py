@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from vcrl.fields import from_mapping
+from vcrl.icrl.schedule import SCHEDULES
 from vcrl.synthesis import SOLVERS
 
 
@@ -28,6 +29,11 @@ class ICRLConfig:
     # when every route subsystem exceeds its certification requirement by certify_margin (vcrl.verify.certify)
     certify_margin: float = 0.005
     max_certifications: int = 20  # attempts before the run ends budget_exhausted
+    # what the decomposition may ask for (vcrl.icrl.schedule): paper (Algorithm 1), headroom, stall or adaptive
+    schedule: str = "paper"
+    headroom: float = 2.0  # headroom, adaptive: p_c <= 1 - (1 + headroom) (1 - sigma*_c)
+    stall_trainings: int = 2  # stall, adaptive: converged when the last this many trainings ...
+    stall_epsilon: float = 0.01  # ... raised the value by less than this
 
     def __post_init__(self):
         for name in ("n_train", "n_max", "rollouts", "estimate_rollouts"):
@@ -56,6 +62,17 @@ class ICRLConfig:
         k = self.max_certifications
         if isinstance(k, bool) or not isinstance(k, int) or k <= 0:
             raise ValueError(f"max_certifications must be a positive integer, got {k!r}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
+        h = self.headroom
+        if isinstance(h, bool) or not isinstance(h, int | float) or not 0.0 <= h < 1e6:
+            raise ValueError(f"headroom must be a number >= 0, got {h!r}")
+        t = self.stall_trainings
+        if isinstance(t, bool) or not isinstance(t, int) or t <= 0:
+            raise ValueError(f"stall_trainings must be a positive integer, got {t!r}")
+        e = self.stall_epsilon
+        if isinstance(e, bool) or not isinstance(e, int | float) or not 0.0 < e < 1.0:
+            raise ValueError(f"stall_epsilon must lie in (0, 1), got {e!r}")
 
     @property
     def alpha(self) -> float:

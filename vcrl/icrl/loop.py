@@ -63,6 +63,7 @@ from vcrl.hlm import HLM, build_hlm, max_reach
 from vcrl.hlm.planning import Plan
 from vcrl.icrl.backend import Backend, Capability, bounded_backend, exact_backend
 from vcrl.icrl.config import ICRLConfig
+from vcrl.icrl.schedule import soft_spec
 from vcrl.icrl.state import LoopState, SubsystemRecord
 from vcrl.properties import Reach
 from vcrl.spec import Spec
@@ -304,6 +305,19 @@ class ICRL:
         self._emit("certification", attempt=attempt)
         return passed
 
+    # -- the schedule ------------------------------------------------------------------------
+
+    def _decompose(self, spec_i: Spec, state: LoopState) -> tuple[Decomposition, bool]:
+        """The decomposition under the schedule's soft caps (`vcrl.icrl.schedule`) where one is feasible, else
+        under the hard caps alone (Algorithm 1's), which alone can make a run infeasible; (decomposition, soft)."""
+        cfg = self.config
+        if cfg.schedule != "paper":
+            spec_s = soft_spec(spec_i, state, cfg.schedule, cfg.headroom, cfg.stall_trainings, cfg.stall_epsilon)
+            dec = decompose(spec_s, self.task, cfg.solver)
+            if dec.feasible:
+                return dec, True
+        return decompose(spec_i, self.task, cfg.solver), False
+
     # -- verdicts ---------------------------------------------------------------------------
 
     def _infeasible_reason(self, dec: Decomposition, state: LoopState) -> str:
@@ -347,7 +361,7 @@ class ICRL:
         while True:
             it_start = time.perf_counter()
             spec_i = planning_spec(self.spec, state)
-            dec = decompose(spec_i, self.task, cfg.solver)
+            dec, soft = self._decompose(spec_i, state)
             if not dec.feasible:
                 state.status, state.reason = "infeasible", self._infeasible_reason(dec, state)
                 break
@@ -418,6 +432,8 @@ class ICRL:
 
             t0 = time.perf_counter()
             k = self.spec.names.index(name)
+            if not rec.curve:
+                rec.curve.append(rec.lower_bound)
             policy = be.train(name, self.policies.get(name), n_steps, derive_seed(cfg.seed, k, 0), log_update)
             train_time = time.perf_counter() - t0
             trained = be.steps(policy) - rec.steps
@@ -427,6 +443,7 @@ class ICRL:
             if name in state.pending:
                 state.pending.remove(name)
             self._estimate(name, state, iteration)
+            rec.curve.append(rec.lower_bound)
             if rec.steps >= cfg.n_max:
                 rec.capped = True
                 self._emit(
@@ -435,6 +452,7 @@ class ICRL:
             if state.history and state.history[-1]["planned_route"] != list(dec.path):
                 self._emit("replan", before=state.history[-1]["planned_route"], after=list(dec.path))
             record = self._evaluate(state, dec, name, trained, train_time)
+            record["caps"] = "soft" if soft else "hard"  # which decomposition chose what to train
             state.iteration += 1
             record["wall_time_s"] = time.perf_counter() - it_start
             state.history.append(record)
@@ -494,7 +512,9 @@ class ICRL:
             "decomposition_proven": dec.proven,
             "planned_route": list(dec.path),
             "subsystems": {
-                n: asdict(r) | {"requirement": (dec.requirements or {}).get(n)} for n, r in state.subsystems.items()
+                n: {k: v for k, v in asdict(r).items() if k != "curve"}
+                | {"requirement": (dec.requirements or {}).get(n)}
+                for n, r in state.subsystems.items()
             },
             "route": list(plan.path),
             "predicted_success": predicted.value,

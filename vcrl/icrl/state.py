@@ -20,6 +20,7 @@ class SubsystemRecord:
     optimal: float | None = None  # inf_s sigma*_c(s) where the backend knows it
     policy_file: str | None = None
     policy_sha256: str | None = None  # of the policy file: a flipped byte is detected before loading
+    curve: list[float] = field(default_factory=list)  # lower_bound before the first training and after each one
 
 
 @dataclass
