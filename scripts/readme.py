@@ -321,6 +321,27 @@ def block_ball_transfer() -> str:
     )
 
 
+def block_schedule() -> str:
+    """The schedules side by side on the labyrinth, from schedule.md."""
+    path = RESULTS / "schedule.md"
+    rows = md_tables(path)[1]
+    cpu = re.search(r", on (.+?) \(\d+ cores", path.read_text())
+    seeds = re.search(r"seeds ([\d, ]+);", path.read_text())
+    lines = [
+        f"Seeds {seeds.group(1) if seeds else '?'} on {cpu.group(1) if cpu else 'the benchmark machine'} "
+        "(`benchmarks/results/schedule.md`, the paper's loop settings otherwise, compilation cache off):",
+        "",
+        "| schedule | satisfied | training steps: median / max | wall s: median | final routes |",
+        "|---|---:|---:|---:|---|",
+    ]
+    lines += [
+        f"| {r['schedule']} | {r['satisfied'].replace(' ', '')} | {r['training steps: median']} / {r['max']} | "
+        f"{r['wall s: median']} | {r['final routes']} |"
+        for r in rows
+    ]
+    return "\n".join(lines) + "\n"
+
+
 def block_sb3() -> str:
     """SB3's PPO beside vcrl's JAX PPO on the labyrinth, from sb3-icrl.md."""
     per_run, medians = md_tables(RESULTS / "sb3-icrl.md")[:2]
@@ -460,6 +481,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "transfer": block_transfer,
     "transfer-coverage": block_transfer_coverage,
     "ball-transfer": block_ball_transfer,
+    "schedule": block_schedule,
     "startup": block_startup,
     "sb3": block_sb3,
     "ball": block_ball,

@@ -38,6 +38,11 @@ continuous labyrinth): there the end-to-end certificate is drawn afresh in
 every attempt, and the inherited bounds enter only the HLM bound reported
 beside it, which holds for the sampled entry distributions.
 
+What to train next comes from the decomposition; `loop.schedule`
+(`vcrl.icrl.schedule`) may add soft caps to it (headroom below sigma*,
+stalled subsystems), falling back to the hard caps alone when no route meets
+them.  Soft caps never touch planning values, guarantees or verdicts.
+
 The run ends `infeasible` when no route can reach 1 - delta under the caps
 (the reason says, for each blocking cap, whether it is sigma* or a budget
 cap), and `budget_exhausted` when the global step budget, or the number of
