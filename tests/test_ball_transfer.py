@@ -214,7 +214,7 @@ def test_one_lava_cell_or_another_damping_changes_the_fingerprint_and_says_where
     base = ball_local_model(ball(1), "hall.w-s")
     lava = ball_local_model(load_ball(_copy_with(tmp_path / "a", "hall", (2, 4), "L")), "hall.w-s")
     assert lava.fingerprint != base.fingerprint
-    assert lava.difference(base.describe()) == "local cell (3, 5) is 'L' here, '.' there"  # room (2, 4) + ring
+    assert lava.difference(base.describe()) == "room cell (2, 4) is 'L' here, '.' there"
     damp = ball_local_model(load_ball(_copy_with(tmp_path / "b", "hall", (1, 1), ".", {"damping": 0.6})), "hall.w-s")
     assert damp.fingerprint != base.fingerprint and damp.difference(base.describe()).startswith("its physics")
 
@@ -315,7 +315,7 @@ def test_library_check_refuses_a_room_changed_by_one_lava_cell(shifted, tmp_path
     rows = reusable(Library.open(out / "library"), changed)
     assert rows["start.start-e"]["reusable"] and rows["goal.n-goal"]["reusable"]
     assert not rows["hall.w-s"]["reusable"]
-    assert "local cell (5, 5) is 'L' here, '.' there" in rows["hall.w-s"]["reason"]
+    assert "room cell (4, 4) is 'L' here, '.' there" in rows["hall.w-s"]["reason"]
     rc, stdout, stderr = main_inprocess("library", "check", out / "library", tmp_path / "ball-1.yaml", "--json")
     assert rc == 0 and stderr == ""
     assert json.loads(stdout)["hall.w-s"]["reusable"] is False
@@ -337,7 +337,7 @@ def test_adopt_refuses_the_changed_room_loads_the_rest_and_charges_their_alpha(s
     state = loop.initial_state()
     lib = Library.open(out / "library")
     reused, refused, policies = adopt(lib, be, loop, state)
-    assert set(refused) == {"hall.w-s"} and "local cell (5, 5)" in refused["hall.w-s"]
+    assert set(refused) == {"hall.w-s"} and "room cell (4, 4)" in refused["hall.w-s"]
     assert set(reused) == set(policies) == {"start.start-e", "goal.n-goal"}
     assert "hall.w-s" not in loop.policies and state.subsystems["hall.w-s"].steps == 0
     for n in reused:

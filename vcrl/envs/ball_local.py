@@ -92,8 +92,8 @@ class BallLocalModel:
         a, b = ours["map"], list(theirs.get("map") or [])
         for y, (ra, rb) in enumerate(zip(a, b, strict=False)):
             for x, (ca, cb) in enumerate(zip(ra, rb, strict=False)):
-                if ca != cb:
-                    return f"local cell ({x}, {y}) is {ca!r} here, {cb!r} there"
+                if ca != cb:  # in room cells (the ring is local cell 0)
+                    return f"room cell ({x - 1}, {y - 1}) is {ca!r} here, {cb!r} there"
         return "no difference" if a == b else "its map differs in size"
 
 

@@ -18,7 +18,11 @@ coupling of `vcrl.envs.rooms`; checked, and a violation stops the run), is
 the p_c the HLM plans with.  With estimator rollouts the library's final
 certification (per-state counts of the local model) is the p_c, and the
 entry's alpha is charged to the run (`LoopState.inherited`; the loop's
-attempts share what is left).  A mismatch is printed with its reason and
+attempts share what is left).  A ball labyrinth built on rooms (the
+continuous version, `vcrl.envs.ball_local`) has no tabular model: its
+library bound is the local model's pooled certification under the entry
+distribution, nothing is re-verified, and each labyrinth is certified by its
+own fresh end-to-end rollouts.  A mismatch is printed with its reason and
 the subsystem starts untrained.  The HLM with these values is planned
 before any step (`planned_before_steps` in transfer.json); ICRL then trains
 only what the decomposition still asks for, preferring routes through
