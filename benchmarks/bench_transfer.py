@@ -133,14 +133,11 @@ def report(rows: list[dict]) -> str:
 
 
 def interval(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
-    """The two-sided Clopper-Pearson interval of k successes in n."""
-    from scipy.stats import beta
+    """The two-sided Clopper-Pearson interval of k successes in n (vcrl's one-sided bounds at 1 - (1 - level) / 2)."""
+    from vcrl.verify.estimate import clopper_pearson_lower, clopper_pearson_upper
 
-    a = (1.0 - level) / 2
-    return (
-        0.0 if k == 0 else float(beta.ppf(a, k, n - k + 1)),
-        1.0 if k == n else float(beta.ppf(1 - a, k + 1, n - k)),
-    )
+    side = 1.0 - (1.0 - level) / 2
+    return float(clopper_pearson_lower(k, n, side)), float(clopper_pearson_upper(k, n, side))
 
 
 def report_continuous(rows: list[dict]) -> str:

@@ -219,6 +219,21 @@ def test_one_lava_cell_or_another_damping_changes_the_fingerprint_and_says_where
     assert damp.fingerprint != base.fingerprint and damp.difference(base.describe()).startswith("its physics")
 
 
+def test_a_door_less_changes_the_fingerprint(tmp_path):
+    """hall without its (unconnected) east door: the door cell is wall either way, but only a door is guarded."""
+    base = ball_local_model(ball(1), "hall.w-s")
+    f = _copy_with(tmp_path, "hall", (6, 3), "#")
+    data = yaml.safe_load((tmp_path / "rooms" / "hall.yaml").read_text())
+    del data["doors"]["e"]
+    data["subsystems"] = [x for x in data["subsystems"] if "e" not in (x["entry"], x["exit"])]
+    (tmp_path / "rooms" / "hall.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    doorless = ball_local_model(load_ball(f), "hall.w-s")
+    assert list(doorless.lab.layout.rows) == list(base.lab.layout.rows)  # the same map ...
+    assert len(doorless.lab.guards) == len(base.lab.guards) - 1  # ... one guard less
+    assert doorless.fingerprint != base.fingerprint
+    assert doorless.difference(base.describe()) == "its closed doors are [[3, 0]] here, [[3, 0], [6, 3]] there"
+
+
 # ---------------------------------------------------------------- 4. a real transfer
 
 

@@ -460,7 +460,7 @@ def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> d
     policies = rundir.load_policies(state, backend)
     exact_be = exact_backend(backend)
     # the certificate, recomputed from the attempts' recorded counts alone
-    attempts = [a for r in state.history for a in r.get("certifications", [])]
+    attempts = state.certifications()
     passing = next((a for a in attempts if a["passed"]), None)
     recorded = None
     if passing is not None:
@@ -546,7 +546,7 @@ def certified_model(out: Path) -> tuple[Any, dict[str, float], str]:
         if statistical
         else "p_c: exact infima over entry states of each policy's success (tabular model)"
     )
-    passing = [a for r in state.history for a in r.get("certifications", []) if a["passed"]]
+    passing = [a for a in state.certifications() if a["passed"]]
     if passing and "end_to_end" in passing[0]:  # sampled entry sets: the run's guarantee is the end-to-end bound
         basis += "; they hold for the sampled entry distributions only, not the infimum Theorem 1 needs"
     return build_hlm(spec), values, basis

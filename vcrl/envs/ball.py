@@ -379,9 +379,10 @@ def _check_regions(lab: BallLabyrinth, source: str) -> None:
                     f"{source}: {what} region (point {name} at ({x:g}, {y:g}) m, radius {rad:g} m) overlaps a wall "
                     f"for a ball of radius {r:g} m: make the cell larger or the radius smaller"
                 )
-        for x0, y0, x1, y1 in lava + guards:
-            if _distance_to_rect(x, y, x0, y0, x1, y1) < rad - 1e-9:
-                raise BallError(f"{source}: {what} region (point {name} at ({x:g}, {y:g}) m) overlaps lava")
+        for rects, kind in ((lava, "lava"), (guards, "the guard of the room's edge or of a closed door")):
+            for x0, y0, x1, y1 in rects:
+                if _distance_to_rect(x, y, x0, y0, x1, y1) < rad - 1e-9:
+                    raise BallError(f"{source}: {what} region (point {name} at ({x:g}, {y:g}) m) overlaps {kind}")
 
 
 def _distance_to_rect(x: float, y: float, x0: float, y0: float, x1: float, y1: float) -> float:
@@ -435,7 +436,8 @@ def ball_from_text(text: str, source: str, base: Path | None = None) -> BallLaby
 
 
 def mjcf(lab: BallLabyrinth) -> str:
-    """The labyrinth as an MJCF model: a floor, the walls as boxes, the ball on two slide joints pushed by two
+    """The labyrinth as an MJCF model: a floor, the walls as boxes (positions and sizes at full precision, so that
+    a room's boxes are the same numbers wherever it is placed), the ball on two slide joints pushed by two
     motors.  Contacts are frictionless (condim 1): the floor's friction is the joints' viscous damping, and the
     ball slides along walls.  Lava is drawn on the floor but does not collide (it ends episodes, see above)."""
     p = lab.physics
@@ -444,8 +446,8 @@ def mjcf(lab: BallLabyrinth) -> str:
     geoms = []
     for k, (x0, y0, x1, y1) in enumerate(lab.wall_rects()):
         geoms.append(
-            f'    <geom name="wall{k}" type="box" pos="{(x0 + x1) / 2:.6g} {(y0 + y1) / 2:.6g} {p.wall_height / 2:.6g}" '
-            f'size="{(x1 - x0) / 2:.6g} {(y1 - y0) / 2:.6g} {p.wall_height / 2:.6g}" rgba="0.45 0.45 0.5 1"/>'
+            f'    <geom name="wall{k}" type="box" pos="{(x0 + x1) / 2:.17g} {(y0 + y1) / 2:.17g} {p.wall_height / 2:.6g}" '
+            f'size="{(x1 - x0) / 2:.17g} {(y1 - y0) / 2:.17g} {p.wall_height / 2:.6g}" rgba="0.45 0.45 0.5 1"/>'
         )
     for k, (x0, y0, x1, y1) in enumerate(lab.lava_rects()):
         geoms.append(

@@ -28,10 +28,10 @@ distribution (the entry condition is part of the fingerprint); the
 labyrinth's own guarantee still comes from fresh end-to-end rollouts.
 
 `describe()` is what determines the local model (the room's cells with its
-doors open or closed as above, the local entry and exit points, T_c, the
-physics and the conditions; not the training reward, which only shapes
-learning), and `fingerprint` is its sha256: equal fingerprints, equal local
-models, in every labyrinth.
+doors open or closed as above, which cells are closed doors (guarded), the
+local entry and exit points, T_c, the physics and the conditions; not the
+training reward, which only shapes learning), and `fingerprint` is its
+sha256: equal fingerprints, equal local models, in every labyrinth.
 """
 
 from __future__ import annotations
@@ -59,6 +59,7 @@ class BallLocalModel:
     ref: RoomRef
     lab: BallLabyrinth  # the room alone: one subsystem, `name`, from point "entry" to point "exit"
     offset: tuple[float, float]  # metres: a global position is the local one plus this
+    closed: tuple[tuple[int, int], ...]  # room cells of the other doors: closed, and guarded
 
     def to_local(self, xy) -> np.ndarray:
         """Local positions of global ones (..., 2)."""
@@ -69,6 +70,7 @@ class BallLocalModel:
         return {
             "size": list(self.ref.size),
             "map": list(self.lab.layout.rows),
+            "closed_doors": [list(c) for c in self.closed],  # drawn as wall in `map`, but guarded
             "entry": list(self.lab.points["entry"]),
             "exit": list(self.lab.points["exit"]),
             "horizon": self.lab.subsystems[0].horizon,
@@ -86,9 +88,10 @@ class BallLocalModel:
     def difference(self, theirs: Mapping[str, Any]) -> str:
         """The first difference between this local model and another's `describe()`, in words."""
         ours = self.describe()
-        for key in ("size", "horizon", "physics", "entry_condition", "exit_condition", "entry", "exit"):
+        for key in ("size", "horizon", "physics", "entry_condition", "exit_condition", "entry", "exit", "closed_doors"):
             if ours.get(key) != theirs.get(key):
-                return f"its {key.replace('_', ' ')} is {ours.get(key)} here, {theirs.get(key)} there"
+                verb = "are" if key == "closed_doors" else "is"
+                return f"its {key.replace('_', ' ')} {verb} {ours.get(key)} here, {theirs.get(key)} there"
         a, b = ours["map"], list(theirs.get("map") or [])
         for y, (ra, rb) in enumerate(zip(a, b, strict=False)):
             for x, (ca, cb) in enumerate(zip(ra, rb, strict=False)):
@@ -169,7 +172,7 @@ def ball_local_model(lab: BallLabyrinth, name: str) -> BallLocalModel:
     from vcrl.envs.ball import _check_regions
 
     _check_regions(local, local.source)
-    return BallLocalModel(name, ref, local, offset)
+    return BallLocalModel(name, ref, local, offset, tuple(sorted(closed)))
 
 
 def ball_local_models(lab: BallLabyrinth) -> dict[str, BallLocalModel]:

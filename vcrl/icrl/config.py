@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from vcrl.fields import from_mapping
@@ -65,7 +66,7 @@ class ICRLConfig:
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
         h = self.headroom
-        if isinstance(h, bool) or not isinstance(h, int | float) or not 0.0 <= h < 1e6:
+        if isinstance(h, bool) or not isinstance(h, int | float) or not math.isfinite(h) or h < 0.0:
             raise ValueError(f"headroom must be a number >= 0, got {h!r}")
         t = self.stall_trainings
         if isinstance(t, bool) or not isinstance(t, int) or t <= 0:

@@ -133,7 +133,7 @@ def certified_values(spec: Spec, state: LoopState, statistical: bool) -> dict[st
     the passing certification attempt (rollouts estimator; all 0 when none passed)."""
     if not statistical:
         return {c.name: float(state.subsystems[c.name].lower_bound) for c in spec.subsystems}
-    attempts = [a for r in state.history for a in r.get("certifications", [])]
+    attempts = state.certifications()
     passing = next((a for a in attempts if a["passed"]), None)
     return attempt_bounds(spec, passing) if passing is not None else {c.name: 0.0 for c in spec.subsystems}
 

@@ -52,6 +52,10 @@ class LoopState:
         """The alpha of the library bounds this run may use (rollouts mode): part of its own alpha budget."""
         return float(sum(v["alpha"] for v in self.inherited.values()))
 
+    def certifications(self) -> list[dict]:
+        """Every certification attempt of the run, in order (each iteration record keeps its own)."""
+        return [a for r in self.history for a in r.get("certifications", [])]
+
     def inherits(self, name: str) -> dict | None:
         """The library certificate `name` still stands on (None once it has been trained here)."""
         v = self.inherited.get(name)

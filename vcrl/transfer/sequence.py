@@ -274,7 +274,7 @@ def update_library(
     settings = trainer_settings(backend)
     final: dict[str, dict] = {}
     if loop.statistical:
-        attempts = _attempts(state)
+        attempts = state.certifications()
         passing = [a for a in attempts if a["passed"]]
         final = {n: d for n, d in passing[-1]["subsystems"].items() if "inherited" not in d} if passing else {}
         # the alpha a stored bound carries: the shares of *every* attempt that certified the subsystem afresh in
@@ -501,7 +501,7 @@ def run_transfer(
                 "wall_time_s": state.elapsed_s,
                 # sampled entry sets (the continuous labyrinth): the fresh composite rollouts that granted it
                 "end_to_end": next(
-                    (a["end_to_end"] for a in _attempts(state) if a["passed"] and "end_to_end" in a), None
+                    (a["end_to_end"] for a in state.certifications() if a["passed"] and "end_to_end" in a), None
                 ),
                 "library_added": added,
                 "trained_in": {
@@ -512,10 +512,6 @@ def run_transfer(
         _write_record(out, record)
         emit({"event": "transfer_done", "labyrinth": label, "row": row})
     return record
-
-
-def _attempts(state) -> list[dict]:
-    return [a for r in state.history for a in r.get("certifications", [])]
 
 
 def open_record(out: str | Path) -> dict:
