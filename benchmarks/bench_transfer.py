@@ -51,6 +51,55 @@ def run_seed(seed: int, out: Path, timeout: float | None, sequence: Path = SEQUE
     return row | {"labyrinths": json.loads((out / f"seed{seed}.json").read_text())["labyrinths"]}
 
 
+def per_labyrinth(rows: list[dict], names: list[str], last: str, cell) -> str:
+    """The per-labyrinth table over seeds; its last column is `last`, filled by cell(name, rows of that name)."""
+    summary = []
+    for k, name in enumerate(names):
+        labs = [r["labyrinths"][k] for r in rows if len(r["labyrinths"]) > k]
+        steps = [lab["training_steps"] for lab in labs]
+        summary.append(
+            [
+                name,
+                f"{sum(lab['status'] == 'satisfied' for lab in labs)} / {len(rows)}",
+                f"{statistics.median(len(lab['trained']) for lab in labs):g}",
+                f"{statistics.median(len(lab['reused']) for lab in labs):g}",
+                f"{fmt(int(statistics.median(steps)))} / {fmt(max(steps))}",
+                fmt(min(lab["guaranteed_success"] for lab in labs)),
+                cell(name, labs),
+            ]
+        )
+    header = ["labyrinth", "satisfied", "trained (median)", "reused (median)", "training steps: median / max"]
+    return "### Per labyrinth (over seeds)\n\n" + table([*header, "guaranteed: min", last], summary)
+
+
+def sequence_table(rows: list[dict], names: list[str], planned: str) -> str:
+    """The whole sequence over seeds: satisfied, training steps, the last labyrinth's 0-step plan, wall, RSS."""
+    totals = [sum(lab["training_steps"] for lab in r["labyrinths"]) for r in rows if r["labyrinths"]]
+    walls = [r["process_wall_s"] for r in rows]
+    rss = [r["peak_rss_mib"] for r in rows]
+    last = [r["labyrinths"][-1] for r in rows if r["labyrinths"]]
+    done = sum(
+        all(lab["status"] == "satisfied" for lab in r["labyrinths"]) and len(r["labyrinths"]) == len(names)
+        for r in rows
+    )
+    zero = sum(lab["training_steps"] == 0 and lab["planned_before_steps"]["value"] >= 0.95 for lab in last)
+    overall = [
+        ["seeds", ", ".join(str(r["seed"]) for r in rows)],
+        ["every labyrinth satisfied", f"{done} / {len(rows)} seeds"],
+        [
+            "training steps of the sequence: median / max",
+            f"{fmt(int(statistics.median(totals)))} / {fmt(max(totals))}" if totals else "-",
+        ],
+        [
+            f"{names[-1] if names else 'last'}: 0 training steps and {planned} ≥ 0.95 before any step",
+            f"{zero} / {len(last)} seeds",
+        ],
+        ["wall time s (whole process): median / max", f"{statistics.median(walls):.1f} / {max(walls):.1f}"],
+        ["peak RSS MiB: median / max", f"{statistics.median(rss):.0f} / {max(rss):.0f}"],
+    ]
+    return "### The sequence\n\n" + table(["quantity", "value"], overall)
+
+
 def report(rows: list[dict]) -> str:
     per = []
     for r in rows:
@@ -77,58 +126,17 @@ def report(rows: list[dict]) -> str:
     header += ["guaranteed", "exact (afterwards)", "empirical (300, 95% CI)", "route"]
     parts = ["### Per seed and labyrinth\n\n" + table(header, per)]
     names = [lab["labyrinth"] for lab in rows[0]["labyrinths"]] if rows and rows[0]["labyrinths"] else []
-    summary = []
-    for k, name in enumerate(names):
-        labs = [r["labyrinths"][k] for r in rows if len(r["labyrinths"]) > k]
-        steps = [lab["training_steps"] for lab in labs]
-        summary.append(
-            [
-                name,
-                f"{sum(lab['status'] == 'satisfied' for lab in labs)} / {len(rows)}",
-                f"{statistics.median(len(lab['trained']) for lab in labs):g}",
-                f"{statistics.median(len(lab['reused']) for lab in labs):g}",
-                f"{fmt(int(statistics.median(steps)))} / {fmt(max(steps))}",
-                fmt(min(lab["guaranteed_success"] for lab in labs)),
-                f"{sum(lab['guaranteed_success'] <= lab['exact_success'] + 1e-12 for lab in labs)} / {len(labs)}",
-            ]
-        )
     parts.append(
-        "### Per labyrinth (over seeds)\n\n"
-        + table(
-            [
-                "labyrinth",
-                "satisfied",
-                "trained (median)",
-                "reused (median)",
-                "training steps: median / max",
-                "guaranteed: min",
-                "guaranteed ≤ exact",
-            ],
-            summary,
+        per_labyrinth(
+            rows,
+            names,
+            "guaranteed ≤ exact",
+            lambda name, labs: (
+                f"{sum(lab['guaranteed_success'] <= lab['exact_success'] + 1e-12 for lab in labs)} / {len(labs)}"
+            ),
         )
     )
-    totals = [sum(lab["training_steps"] for lab in r["labyrinths"]) for r in rows if r["labyrinths"]]
-    walls = [r["process_wall_s"] for r in rows]
-    rss = [r["peak_rss_mib"] for r in rows]
-    last = [r["labyrinths"][-1] for r in rows if r["labyrinths"]]
-    overall = [
-        ["seeds", ", ".join(str(r["seed"]) for r in rows)],
-        [
-            "every labyrinth satisfied",
-            f"{sum(all(lab['status'] == 'satisfied' for lab in r['labyrinths']) and len(r['labyrinths']) == len(names) for r in rows)} / {len(rows)} seeds",
-        ],
-        [
-            "training steps of the sequence: median / max",
-            f"{fmt(int(statistics.median(totals)))} / {fmt(max(totals))}" if totals else "-",
-        ],
-        [
-            f"{names[-1] if names else 'last'}: 0 training steps and planned value ≥ 0.95 before any step",
-            f"{sum(lab['training_steps'] == 0 and lab['planned_before_steps']['value'] >= 0.95 for lab in last)} / {len(last)} seeds",
-        ],
-        ["wall time s (whole process): median / max", f"{statistics.median(walls):.1f} / {max(walls):.1f}"],
-        ["peak RSS MiB: median / max", f"{statistics.median(rss):.0f} / {max(rss):.0f}"],
-    ]
-    parts.append("### The sequence\n\n" + table(["quantity", "value"], overall))
+    parts.append(sequence_table(rows, names, "planned value"))
     return "\n\n".join(parts) + "\n"
 
 
@@ -175,58 +183,15 @@ def report_continuous(rows: list[dict]) -> str:
     header += ["fresh end-to-end rollouts (95% CI)", "prediction in CI", "route"]
     parts = ["### Per seed and labyrinth\n\n" + table(header, per)]
     names = [lab["labyrinth"] for lab in rows[0]["labyrinths"]] if rows and rows[0]["labyrinths"] else []
-    summary = []
-    for k, name in enumerate(names):
-        labs = [r["labyrinths"][k] for r in rows if len(r["labyrinths"]) > k]
-        steps = [lab["training_steps"] for lab in labs]
-        summary.append(
-            [
-                name,
-                f"{sum(lab['status'] == 'satisfied' for lab in labs)} / {len(rows)}",
-                f"{statistics.median(len(lab['trained']) for lab in labs):g}",
-                f"{statistics.median(len(lab['reused']) for lab in labs):g}",
-                f"{fmt(int(statistics.median(steps)))} / {fmt(max(steps))}",
-                fmt(min(lab["guaranteed_success"] for lab in labs)),
-                f"{sum(inside.get(name, []))} / {len(inside.get(name, []))}" if name in inside else "-",
-            ]
-        )
     parts.append(
-        "### Per labyrinth (over seeds)\n\n"
-        + table(
-            [
-                "labyrinth",
-                "satisfied",
-                "trained (median)",
-                "reused (median)",
-                "training steps: median / max",
-                "guaranteed: min",
-                "prediction in CI (planned on library bounds)",
-            ],
-            summary,
+        per_labyrinth(
+            rows,
+            names,
+            "prediction in CI (planned on library bounds)",
+            lambda name, labs: f"{sum(inside[name])} / {len(inside[name])}" if name in inside else "-",
         )
     )
-    totals = [sum(lab["training_steps"] for lab in r["labyrinths"]) for r in rows if r["labyrinths"]]
-    walls = [r["process_wall_s"] for r in rows]
-    rss = [r["peak_rss_mib"] for r in rows]
-    last = [r["labyrinths"][-1] for r in rows if r["labyrinths"]]
-    overall = [
-        ["seeds", ", ".join(str(r["seed"]) for r in rows)],
-        [
-            "every labyrinth satisfied",
-            f"{sum(all(lab['status'] == 'satisfied' for lab in r['labyrinths']) and len(r['labyrinths']) == len(names) for r in rows)} / {len(rows)} seeds",
-        ],
-        [
-            "training steps of the sequence: median / max",
-            f"{fmt(int(statistics.median(totals)))} / {fmt(max(totals))}" if totals else "-",
-        ],
-        [
-            f"{names[-1] if names else 'last'}: 0 training steps and HLM bound ≥ 0.95 before any step",
-            f"{sum(lab['training_steps'] == 0 and lab['planned_before_steps']['value'] >= 0.95 for lab in last)} / {len(last)} seeds",
-        ],
-        ["wall time s (whole process): median / max", f"{statistics.median(walls):.1f} / {max(walls):.1f}"],
-        ["peak RSS MiB: median / max", f"{statistics.median(rss):.0f} / {max(rss):.0f}"],
-    ]
-    parts.append("### The sequence\n\n" + table(["quantity", "value"], overall))
+    parts.append(sequence_table(rows, names, "HLM bound"))
     return "\n\n".join(parts) + "\n"
 
 
