@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from vcrl.envs.ball import BallError, BallLabyrinth, BallSubsystem
+from vcrl.envs.ball import BallError, BallLabyrinth, BallSubsystem, _check_regions
 from vcrl.envs.layout import RoomRef, layout_from_dict
 
 _FAR = 1.0e6  # metres: the guards outside the room reach this far
@@ -60,10 +60,6 @@ class BallLocalModel:
     lab: BallLabyrinth  # the room alone: one subsystem, `name`, from point "entry" to point "exit"
     offset: tuple[float, float]  # metres: a global position is the local one plus this
     closed: tuple[tuple[int, int], ...]  # room cells of the other doors: closed, and guarded
-
-    def to_local(self, xy) -> np.ndarray:
-        """Local positions of global ones (..., 2)."""
-        return np.asarray(xy, dtype=np.float64) - np.asarray(self.offset)
 
     def describe(self) -> dict:
         """The canonical description the fingerprint hashes (module docstring), in local cells and metres."""
@@ -129,7 +125,8 @@ def ball_local_model(lab: BallLabyrinth, name: str) -> BallLocalModel:
         k: (lab.points[p][0] - offset[0], lab.points[p][1] - offset[1])
         for k, p in (("entry", c.entry), ("exit", c.exit))
     }
-    cells = {k: (int(v[0] // s), int(-v[1] // s)) for k, v in local_xy.items()}
+    i, j = lab.cell_of(np.array([local_xy["entry"], local_xy["exit"]]))  # the same cell size as the local model
+    cells = {"entry": (int(i[0]), int(j[0])), "exit": (int(i[1]), int(j[1]))}
     layout = layout_from_dict(
         {
             "name": f"{ref.room}.{ref.entry}-{ref.exit} (local)",
@@ -155,7 +152,7 @@ def ball_local_model(lab: BallLabyrinth, name: str) -> BallLocalModel:
         (x1, -_FAR, _FAR, _FAR),
         (-_FAR, y1, _FAR, _FAR),
         (-_FAR, -_FAR, _FAR, y0),
-        *(((x + 1) * s, -(y + 2) * s, (x + 2) * s, -(y + 1) * s) for x, y in sorted(closed)),  # the other doors
+        *(lab._rect((x + 1, y + 1, x + 1, y + 1)) for x, y in sorted(closed)),  # the other doors, local cells
     ]
     local = replace(
         lab,
@@ -169,8 +166,6 @@ def ball_local_model(lab: BallLabyrinth, name: str) -> BallLocalModel:
         text="",
         guards=tuple(guards),
     )
-    from vcrl.envs.ball import _check_regions
-
     _check_regions(local, local.source)
     return BallLocalModel(name, ref, local, offset, tuple(sorted(closed)))
 

@@ -51,7 +51,7 @@ def soft_spec(spec: Spec, state: LoopState, schedule: str, headroom: float, trai
             continue
         value = c.estimate  # the planning value (at most the hard cap)
         if schedule in ("stall", "adaptive") and stalled(rec, trainings, epsilon):
-            converged[c.name], caps[c.name] = True, value
+            converged[c.name] = True  # capped at its planning value (eq. 17)
         elif schedule in ("headroom", "adaptive") and c.upper_bound is not None:
             caps[c.name] = max(value, min(c.upper_bound, 1.0 - (1.0 + headroom) * (1.0 - c.upper_bound)))
     return spec.with_estimates(converged=converged, upper_bounds=caps)

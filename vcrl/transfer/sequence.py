@@ -124,26 +124,25 @@ def local_bound(backend, name: str, policy) -> tuple[float | None, float | None]
     return float(value), float(optimal_subsystem_success(m.mdp, sub).infimum)
 
 
-def local_models_of(world) -> Callable[[str], Any]:
-    """Subsystem name -> its room's local model, for a rooms `Layout` (`vcrl.envs.rooms.local_model`) or a
-    ball labyrinth built on one (`vcrl.envs.ball_local.ball_local_model`)."""
+def rooms_of(world) -> tuple[Any, Callable[[str], Any]]:
+    """(the rooms layout, subsystem name -> its room's local model) of a rooms `Layout`
+    (`vcrl.envs.rooms.local_model`) or of a ball labyrinth built on one (`vcrl.envs.ball_local.ball_local_model`)."""
     from vcrl.envs.ball import BallLabyrinth
 
     if isinstance(world, BallLabyrinth):
         from vcrl.envs.ball_local import ball_local_model
 
-        return lambda name: ball_local_model(world, name)
+        return world.layout, lambda name: ball_local_model(world, name)
     from vcrl.envs.rooms import local_model
 
-    return lambda name: local_model(world, name)
+    return world, lambda name: local_model(world, name)
 
 
 def reusable(library: Library, world) -> dict[str, dict]:
     """Per subsystem of `world` (a rooms `Layout`, or a ball labyrinth on one), whether the library has it with
     the same local fingerprint (`vcrl library check`; `adopt` also requires the same trainer settings):
     {reusable, bound, basis, trained_in} or {reusable: False, reason}."""
-    layout = getattr(world, "layout", world)  # a ball labyrinth's discrete layout names its rooms
-    local_of = local_models_of(world)
+    layout, local_of = rooms_of(world)
     rows: dict[str, dict] = {}
     for c in layout.subsystems:
         ref = layout.room(c.name)
