@@ -1,15 +1,19 @@
 """Training schedules side by side (`loop.schedule`, vcrl.icrl.schedule): steps and wall time to a guarantee.
 
-One `vcrl run LAYOUT` process per (seed, schedule), the schedules of one seed
-run one after the other, so that every schedule meets the same machine state;
-the paper's loop settings otherwise (JAX PPO, N_train 50k, N_max 500k, exact
-estimator), JAX's compilation cache off.  Per schedule: runs satisfied, median
-and max training steps (the issue's goal on the labyrinth: median <= 400k, max
-<= 600k), median estimation steps, median wall time of the whole process and
-peak RSS, and the final routes.
+One `vcrl run LAYOUT` process per (layout, seed, variant), the variants of one
+seed run one after the other, so that every variant meets the same machine
+state; the paper's loop settings otherwise (JAX PPO, N_train 50k, N_max 500k,
+exact estimator), JAX's compilation cache off.  A variant is a schedule, or
+`SCHEDULE:CHECKS` with `loop.rollout_checks` CHECKS (default: vcrl's,
+`changes`).  Per layout and variant: runs satisfied, median and max training
+steps (the issue's goal on the labyrinth: median <= 400k, max <= 600k),
+median estimation steps and environment interactions (their sum), median wall
+time of the whole process and peak RSS, and the final routes.  The suite
+layouts are examples/suite/*.yaml.
 
     python benchmarks/bench_schedule.py                                   # labyrinth, seeds 0-9, every schedule
-    python benchmarks/bench_schedule.py --seeds 0 1 --schedules paper adaptive
+    python benchmarks/bench_schedule.py --seeds 0 1 --variants paper adaptive paper:every
+    python benchmarks/bench_schedule.py --layouts examples/suite/*.yaml --variants paper adaptive optimism
     python benchmarks/bench_schedule.py --md benchmarks/results/schedule.md
 """
 
@@ -29,22 +33,34 @@ import yaml
 from common import child_env, cpu_model, fmt, git_rev, run_child, table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from vcrl.icrl.config import ROLLOUT_CHECKS
 from vcrl.icrl.schedule import SCHEDULES
 
 
-def run_one(layout: str, schedule: str, seed: int, out: Path, timeout: float | None) -> dict:
-    cfg = out / f"{schedule}.yaml"
-    cfg.write_text(yaml.safe_dump({"loop": {"schedule": schedule}}))
-    run = out / f"{schedule}-seed{seed}"
+def variant(text: str) -> str:
+    """SCHEDULE or SCHEDULE:CHECKS (argparse type)."""
+    schedule, _, checks = text.partition(":")
+    if schedule not in SCHEDULES or (checks and checks not in ROLLOUT_CHECKS):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: a variant is SCHEDULE[:CHECKS], SCHEDULE one of {', '.join(SCHEDULES)}, "
+            f"CHECKS one of {', '.join(ROLLOUT_CHECKS)}"
+        )
+    return text
+
+
+def run_one(layout: str, name: str, seed: int, out: Path, timeout: float | None) -> dict:
+    schedule, _, checks = name.partition(":")
+    tag = f"{Path(layout).stem}-{name.replace(':', '-')}"
+    cfg = out / f"{tag}.yaml"
+    cfg.write_text(yaml.safe_dump({"loop": {"schedule": schedule} | ({"rollout_checks": checks} if checks else {})}))
+    run = out / f"{tag}-seed{seed}"
     cmd = [sys.executable, "-m", "vcrl.cli", "run", layout, "--config", str(cfg), "--seed", str(seed)]
     cmd += ["--out", str(run), "--json", "--no-report"]
-    rc, wall, rss = run_child(
-        cmd, out / f"{schedule}-{seed}.json", out / f"{schedule}-{seed}.log", child_env(), timeout
-    )
-    row = {"schedule": schedule, "seed": seed, "exit": rc, "wall_s": wall, "peak_rss_mib": rss}
+    rc, wall, rss = run_child(cmd, out / f"{tag}-{seed}.json", out / f"{tag}-{seed}.log", child_env(), timeout)
+    row = {"layout": layout, "schedule": name, "seed": seed, "exit": rc, "wall_s": wall, "peak_rss_mib": rss}
     if rc != 0:
-        return row | {"status": "error", "error": (out / f"{schedule}-{seed}.log").read_text()[-300:]}
-    s = json.loads((out / f"{schedule}-{seed}.json").read_text())
+        return row | {"status": "error", "error": (out / f"{tag}-{seed}.log").read_text()[-300:]}
+    s = json.loads((out / f"{tag}-{seed}.json").read_text())
     lines = [json.loads(x) for x in (run / "iterations.jsonl").read_text().splitlines()]
     return row | {
         "status": s["status"],
@@ -95,6 +111,7 @@ def report(rows: list[dict], schedules: list[str]) -> str:
         ok = [r for r in rs if r["status"] == "satisfied"]
         steps = [r["training_steps"] for r in rs if "training_steps" in r]
         est = [r["estimation_steps"] for r in rs if "estimation_steps" in r]
+        both = [r["training_steps"] + r["estimation_steps"] for r in rs if "training_steps" in r]
         routes = Counter(r.get("route", "error") for r in rs)
         summary.append(
             [
@@ -103,6 +120,7 @@ def report(rows: list[dict], schedules: list[str]) -> str:
                 fmt(int(statistics.median(steps))) if steps else "-",
                 fmt(max(steps)) if steps else "-",
                 fmt(int(statistics.median(est))) if est else "-",
+                fmt(int(statistics.median(both))) if both else "-",
                 f"{statistics.median(r['wall_s'] for r in rs):.1f}",
                 f"{max(r['peak_rss_mib'] for r in rs):.0f}",
                 "; ".join(f"{k} ×{v}" for k, v in routes.most_common()),
@@ -117,6 +135,7 @@ def report(rows: list[dict], schedules: list[str]) -> str:
                 "training steps: median",
                 "max",
                 "estimation steps: median",
+                "interactions (sum): median",
                 "wall s: median",
                 "peak RSS MiB: max",
                 "final routes",
@@ -129,9 +148,9 @@ def report(rows: list[dict], schedules: list[str]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--layout", default="labyrinth", help="layout name or file (default labyrinth)")
+    ap.add_argument("--layouts", nargs="+", default=["labyrinth"], help="layout names or files (default labyrinth)")
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(10)), help="seeds (default 0-9)")
-    ap.add_argument("--schedules", nargs="+", choices=SCHEDULES, default=list(SCHEDULES))
+    ap.add_argument("--variants", nargs="+", type=variant, default=list(SCHEDULES), help="SCHEDULE[:CHECKS] ...")
     ap.add_argument("--out", help="directory for the runs (default: a new temporary one, kept)")
     ap.add_argument("--timeout", type=float, help="seconds per run before it is killed (default: none)")
     ap.add_argument("--md", metavar="FILE", help="also write the markdown report to FILE")
@@ -140,22 +159,34 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-schedule-"))
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for seed in args.seeds:
-        for sch in args.schedules:
-            row = run_one(args.layout, sch, seed, out, args.timeout)
-            rows.append(row)
-            print(
-                f"seed {seed} {sch}: {row['status']}, {row.get('training_steps', 0):,} steps, {row['wall_s']:.1f} s",
-                flush=True,
-            )
+    for layout in args.layouts:
+        for seed in args.seeds:
+            for name in args.variants:
+                row = run_one(layout, name, seed, out, args.timeout)
+                rows.append(row)
+                print(
+                    f"{layout} seed {seed} {name}: {row['status']}, {row.get('training_steps', 0):,} steps, "
+                    f"{row['wall_s']:.1f} s",
+                    flush=True,
+                )
+    command = "python benchmarks/bench_schedule.py" + (
+        f" --layouts {' '.join(args.layouts)}" if args.layouts != ["labyrinth"] else ""
+    )
+    if args.variants != list(SCHEDULES):
+        command += f" --variants {' '.join(args.variants)}"
     text = (
-        f"# Training schedules on {args.layout}\n\n"
-        f"`python benchmarks/bench_schedule.py --layout {args.layout}` (one `vcrl run` process per seed and schedule, "
-        f"seeds {', '.join(map(str, args.seeds))}; the paper's loop settings otherwise: JAX PPO, N_train 50k, N_max "
+        f"# Training schedules on {', '.join(Path(x).stem for x in args.layouts)}\n\n"
+        f"`{command}` (one `vcrl run` process per layout, seed and variant, seeds "
+        f"{', '.join(map(str, args.seeds))}; the paper's loop settings otherwise: JAX PPO, N_train 50k, N_max "
         f"500k, exact estimator; compilation cache off), {time.strftime('%Y-%m-%d')}, on {cpu_model()} "
         f"({os.cpu_count()} cores, no GPU), vcrl {git_rev()}. Training steps are PPO environment steps; estimation "
-        "steps are the environment steps of rollouts (estimates and the composite checks).\n\n"
-        + report(rows, args.schedules)
+        "steps are the environment steps of rollouts (estimates and the composite checks); a variant "
+        "`SCHEDULE:every` draws the paper's rollouts (`loop.rollout_checks: every`), the others vcrl's default "
+        "(`changes`).\n\n"
+        + "\n".join(
+            f"## {Path(layout).stem}\n\n" + report([r for r in rows if r["layout"] == layout], args.variants)
+            for layout in args.layouts
+        )
     )
     print(text)
     if args.md:

@@ -19,6 +19,7 @@ from vcrl.backends import LabyrinthBackend
 from vcrl.icrl import ICRL, ICRLConfig, planning_spec
 from vcrl.icrl.schedule import soft_spec, stalled
 from vcrl.icrl.state import SubsystemRecord
+from vcrl.properties import Reach
 
 REPO = Path(__file__).resolve().parent.parent
 SEED0 = REPO / "benchmarks" / "results" / "labyrinth-seed0"
@@ -47,7 +48,7 @@ def test_headroom_caps_by_hand_and_the_first_plan_avoids_c4():
     lp = loop("headroom", headroom=2.0)
     state = lp.initial_state()
     spec = planning_spec(lp.spec, state)
-    soft = soft_spec(spec, state, "headroom", 2.0, 2, 0.01)
+    soft = soft_spec(spec, state, "headroom", 2.0, 2, 0.01, Reach.from_delta(0.05))
     for c in soft.subsystems:
         sigma = state.subsystems[c.name].optimal
         assert sigma is not None

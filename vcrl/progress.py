@@ -54,7 +54,8 @@ def event_line(ev: dict) -> str | None:
             f"{value:.4f}  steps {r['total_steps']:>9,}  {sps:>8,.0f} steps/s"
             f"  route {_route(r['route'], r['planned_success'])}"
             f"  guaranteed {r['guaranteed_success']:.4f}  planned {r['planned_success']:.4f}"
-            f"  predicted {r['predicted_success']:.4f}  empirical {r['empirical_success']['mean']:.3f}"
+            f"  predicted {r['predicted_success']:.4f}"
+            + (f"  empirical {r['empirical_success']['mean']:.3f}" if r["empirical_success"] else "")
         )
     if kind == "capped":
         return (

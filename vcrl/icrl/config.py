@@ -9,6 +9,8 @@ from vcrl.fields import from_mapping
 from vcrl.icrl.schedule import SCHEDULES
 from vcrl.synthesis import SOLVERS
 
+ROLLOUT_CHECKS = ("every", "changes")
+
 
 @dataclass(frozen=True)
 class ICRLConfig:
@@ -35,6 +37,11 @@ class ICRLConfig:
     headroom: float = 2.0  # headroom, adaptive: p_c <= 1 - (1 + headroom) (1 - sigma*_c)
     stall_trainings: int = 2  # stall, adaptive: converged when the last this many trainings ...
     stall_epsilon: float = 0.01  # ... raised the value by less than this
+    # exact estimator only: which rollouts are drawn (they inform, they certify nothing there).  "every": the
+    # paper's, a rollout estimate per training and a composite check per iteration; "changes": the subsystem's
+    # point estimate is its exact mean over entry states, and the composite check runs when the route changes
+    # and on the last iteration
+    rollout_checks: str = "changes"
 
     def __post_init__(self):
         for name in ("n_train", "n_max", "rollouts", "estimate_rollouts"):
@@ -63,6 +70,8 @@ class ICRLConfig:
         k = self.max_certifications
         if isinstance(k, bool) or not isinstance(k, int) or k <= 0:
             raise ValueError(f"max_certifications must be a positive integer, got {k!r}")
+        if self.rollout_checks not in ROLLOUT_CHECKS:
+            raise ValueError(f"rollout_checks must be one of {', '.join(ROLLOUT_CHECKS)}, got {self.rollout_checks!r}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
         h = self.headroom

@@ -198,13 +198,17 @@ class ICRL:
         cfg, be, rec = self.config, self.backend, state.subsystems[name]
         k = self.spec.names.index(name)
         policy = self.policies.get(name)
-        conf = subsystem_confidence(cfg.confidence, len(self.spec.subsystems))
-        est = be.estimate(name, policy, cfg.estimate_rollouts, conf, derive_seed(cfg.seed, iteration, k, 1))
-        state.estimation_steps += est.steps
-        rec.estimate = est.mean
         if self.exact is not None:
             exact = subsystem_success(self.exact.mdp, self.spec.subsystem(name), self.exact.table(name, policy))
             rec.exact, rec.exact_mean = exact.infimum, exact.mean
+        if self.statistical or cfg.rollout_checks == "every":
+            conf = subsystem_confidence(cfg.confidence, len(self.spec.subsystems))
+            est = be.estimate(name, policy, cfg.estimate_rollouts, conf, derive_seed(cfg.seed, iteration, k, 1))
+            state.estimation_steps += est.steps
+            rec.estimate = est.mean
+        else:  # exact, rollout_checks "changes": the point estimate's own expectation, without its noise
+            assert rec.exact_mean is not None
+            rec.estimate = rec.exact_mean
         if self.statistical:
             rec.lower_bound = max(0.0, est.worst_mean - cfg.certify_margin)  # a working value, not a bound
         else:
@@ -317,7 +321,9 @@ class ICRL:
         under the hard caps alone (Algorithm 1's), which alone can make a run infeasible; (decomposition, soft)."""
         cfg = self.config
         if cfg.schedule != "paper":
-            spec_s = soft_spec(spec_i, state, cfg.schedule, cfg.headroom, cfg.stall_trainings, cfg.stall_epsilon)
+            spec_s = soft_spec(
+                spec_i, state, cfg.schedule, cfg.headroom, cfg.stall_trainings, cfg.stall_epsilon, self.task
+            )
             dec = decompose(spec_s, self.task, cfg.solver)
             if dec.feasible:
                 return dec, True
@@ -484,7 +490,12 @@ class ICRL:
     def _evaluate(
         self, state: LoopState, dec: Decomposition, trained: str | None, n_steps: int, train_time: float
     ) -> dict:
-        """Replan on the planning values and evaluate the composition (the curves of Figure 4)."""
+        """Replan on the planning values and evaluate the composition (the curves of Figure 4).
+
+        The composite rollouts (the empirical check) run in every iteration, except with the exact estimator
+        and `rollout_checks: changes`: there they run when the route changes, on the first and the last
+        iteration (the guarantee reaches 1 - delta, or the budget is spent), and `empirical_success` is
+        null in between."""
         cfg, be = self.config, self.backend
         hlm, plan = planned(self.spec, state)
         point = hlm.params({n: state.subsystems[n].estimate for n in hlm.names})
@@ -493,18 +504,28 @@ class ICRL:
         if self.exact is not None:
             tables = {n: self.exact.table(n, self.policies.get(n)) for n in hlm.names}
             exact = float(composite_success(self.exact.mdp, hlm, plan.policy, tables))
-        comp = be.composite_rollouts(
-            hlm, plan.policy, self.policies, cfg.rollouts, derive_seed(cfg.seed, state.iteration + 1, 0, 2)
+        check = (
+            self.statistical
+            or cfg.rollout_checks == "every"
+            or not state.history
+            or state.history[-1]["route"] != list(plan.path)
+            or plan.value >= 1.0 - self.delta
+            or state.total_steps >= cfg.total_budget
         )
-        state.estimation_steps += comp.steps
-        k, n = comp.successes, comp.rollouts
-        conf = 0.95
-        empirical = {
-            "mean": k / n,
-            "lower": float(clopper_pearson_lower(k, n, 1 - (1 - conf) / 2)),
-            "upper": float(clopper_pearson_upper(k, n, 1 - (1 - conf) / 2)),
-            "rollouts": n,
-        }
+        empirical = None
+        if check:
+            comp = be.composite_rollouts(
+                hlm, plan.policy, self.policies, cfg.rollouts, derive_seed(cfg.seed, state.iteration + 1, 0, 2)
+            )
+            state.estimation_steps += comp.steps
+            k, n = comp.successes, comp.rollouts
+            conf = 0.95
+            empirical = {
+                "mean": k / n,
+                "lower": float(clopper_pearson_lower(k, n, 1 - (1 - conf) / 2)),
+                "upper": float(clopper_pearson_upper(k, n, 1 - (1 - conf) / 2)),
+                "rollouts": n,
+            }
         return {
             "iteration": state.iteration + 1,
             "trained": trained,

@@ -17,6 +17,13 @@ no route is feasible under them:
   converged at its value (the refinement's upper-bound constraint, earlier
   than N_max); it is trained again when every route needs it (the fallback).
 - `adaptive`: both.
+- `optimism`: the route whose remaining gap is cheapest, in trainings: each
+  route subsystem's gap under the route's own decomposition (`allocate`),
+  divided by its observed gain per training over its last
+  `stall_trainings` trainings; an untrained subsystem is assumed to close
+  its gap in one training (optimism in the face of uncertainty).  Every
+  subsystem off that route is held at its value.  Of the lightest
+  `MAX_ROUTES` routes only.
 
 Soft caps change only what is trained next.  Planning values, guarantees
 and verdicts use the hard caps alone (`vcrl.icrl.loop.planning_spec`): a run
@@ -26,10 +33,18 @@ hard caps (sigma* or N_max) rule out 1 - delta on every route.
 
 from __future__ import annotations
 
-from vcrl.icrl.state import LoopState, SubsystemRecord
-from vcrl.spec import Spec
+import math
 
-SCHEDULES = ("paper", "headroom", "stall", "adaptive")
+import numpy as np
+
+from vcrl.hlm import build_hlm
+from vcrl.icrl.state import LoopState, SubsystemRecord
+from vcrl.properties import Reach
+from vcrl.spec import Spec
+from vcrl.synthesis.exact import allocate, simple_paths
+
+SCHEDULES = ("paper", "headroom", "stall", "adaptive", "optimism")
+MAX_ROUTES = 32  # optimism: routes compared per iteration, lightest (largest product of caps) first
 
 
 def stalled(rec: SubsystemRecord, trainings: int, epsilon: float) -> bool:
@@ -39,12 +54,56 @@ def stalled(rec: SubsystemRecord, trainings: int, epsilon: float) -> bool:
     return not rec.capped and len(c) > trainings and c[-1] - c[-1 - trainings] < epsilon and c[-1] < 1.0
 
 
-def soft_spec(spec: Spec, state: LoopState, schedule: str, headroom: float, trainings: int, epsilon: float) -> Spec:
+def trainings_to_close(rec: SubsystemRecord, gap: float, trainings: int) -> float:
+    """Trainings a subsystem is expected to need for `gap`, at its observed gain per training (optimism:
+    one for an untrained subsystem, infinitely many for one that stopped improving or is capped)."""
+    if gap <= 1e-12:
+        return 0.0
+    c = rec.curve
+    if len(c) < 2:
+        return 1.0
+    m = min(trainings, len(c) - 1)
+    gain = (c[-1] - c[-1 - m]) / m
+    return gap / gain if gain > 0 and not rec.capped else math.inf
+
+
+def cheapest_route(spec: Spec, state: LoopState, task: Reach, trainings: int) -> set[str] | None:
+    """The subsystems of the route with the fewest expected trainings to 1 - delta under the hard caps of
+    `spec` (ties: the lighter route), or None when no route is feasible."""
+    hlm = build_hlm(spec)
+    lower, upper = hlm.lower, hlm.upper
+    log_target = math.log(task.threshold) if task.threshold > 0 else -math.inf
+    with np.errstate(divide="ignore"):
+        weights = np.where(upper > 0, -np.log(np.maximum(upper, 1e-300)), np.inf)
+    best: tuple[float, list[int]] | None = None
+    for i, ks in enumerate(simple_paths(hlm, weights)):
+        if i >= MAX_ROUTES:
+            break
+        alloc = allocate(lower[ks], upper[ks], log_target)
+        if alloc is None:  # lightest first: no later route has a larger product of caps
+            break
+        cost = sum(
+            trainings_to_close(state.subsystems[hlm.names[k]], float(p - lo), trainings)
+            for k, p, lo in zip(ks, alloc[0], lower[ks], strict=True)
+        )
+        if best is None or cost < best[0]:
+            best = (cost, ks)
+    return None if best is None else {hlm.names[k] for k in best[1]}
+
+
+def soft_spec(
+    spec: Spec, state: LoopState, schedule: str, headroom: float, trainings: int, epsilon: float, task: Reach
+) -> Spec:
     """`spec` (the planning spec with its hard caps) with the schedule's soft caps (module docstring)."""
     if schedule not in SCHEDULES:
         raise ValueError(f"unknown schedule {schedule!r}: choose one of {', '.join(SCHEDULES)}")
     caps: dict[str, float | None] = {}
     converged: dict[str, bool] = {}
+    if schedule == "optimism":
+        route = cheapest_route(spec, state, task, trainings)
+        if route is not None:
+            converged = {c.name: True for c in spec.subsystems if c.name not in route}
+        return spec.with_estimates(converged=converged)
     for c in spec.subsystems:
         rec = state.subsystems[c.name]
         if rec.capped:

@@ -151,11 +151,24 @@ def success_figure(
     ax.axhline(1 - delta, color="tab:red", ls="--", lw=1.2, label=f"required: 1 − δ = {1 - delta:.2f}", zorder=1)
     ax.lines[-1].set_gid("task-required")
     if history:
-        emp = [h["empirical_success"] for h in history]
-        ex = [h["total_steps"] for h in history]
+        # iterations without a composite check (exact estimator, rollout_checks: changes) carry the last one
+        emp, ex, checked = [], [], []
+        for h in history:
+            e = h["empirical_success"] or (emp[-1] if emp else None)
+            if e is not None:
+                checked += [len(emp)] if h["empirical_success"] else []
+                emp.append(e)
+                ex.append(h["total_steps"])
         ax.fill_between(ex, [e["lower"] for e in emp], [e["upper"] for e in emp], step="post", color="0.6", alpha=0.25)
         ax.plot(
-            ex, [e["mean"] for e in emp], color="black", marker="o", lw=1.2, label="empirical: rollouts, 95% CI", **step
+            ex,
+            [e["mean"] for e in emp],
+            color="black",
+            marker="o",
+            markevery=checked,
+            lw=1.2,
+            label="empirical: rollouts, 95% CI",
+            **step,
         )
         ax.lines[-1].set_gid("task-empirical")
         if any(h.get("exact_success") is not None for h in history):

@@ -1,0 +1,168 @@
+"""Learner settings for the labyrinth's lava room c4: exact success and optimality ratio (exact / sigma*).
+
+c4 (T_c = 100) is the subsystem the paper's PPO settings fail: sigma* = 0.9877
+and they reach about 0.93.  Each setting trains c4 from scratch, as ICRL does
+(the same seed derivation, `derive_seed(seed, index of c4, 0)`), for
+`--steps` steps in chunks of N_train = 50k, and after each chunk computes the
+exact success from c4's entry state on the policy's action table (vcrl's
+value iteration over the 1600-state model), so "within 500k" means at one of
+the ten checkpoints.  Settings are PPOConfig overrides of the paper's
+(`vcrl/learn/ppo.py`); `paper` is none.  One process per setting, settings
+one after the other, JAX on the CPU.
+
+    python benchmarks/bench_c4.py                                 # every setting, seeds 0-9
+    python benchmarks/bench_c4.py --settings paper gamma-0.999 --seeds 0 1
+    python benchmarks/bench_c4.py --md benchmarks/results/c4-learner.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+from common import cpu_model, git_rev, table
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+# name -> (PPOConfig overrides, what it changes); the observation stays the one-hot state index (a stationary policy)
+SETTINGS: dict[str, tuple[dict, str]] = {
+    "paper": ({}, "the paper's appendix: 8 x 64 rollouts, gamma 0.99, entropy 0"),
+    "long-rollouts": ({"n_steps": 256}, "8 x 256 = 2048 steps per rollout"),
+    "entropy-0.01": ({"ent_coef": 0.01}, "entropy bonus 0.01"),
+    "gamma-0.999": ({"gamma": 0.999}, "discount 0.999: a safe detour costs less than under 0.99"),
+    "gamma-1": ({"gamma": 1.0}, "undiscounted: the return is the reach indicator itself"),
+    "gamma-0.999-long": ({"gamma": 0.999, "n_steps": 256}, "discount 0.999 and 8 x 256 rollouts"),
+}
+TARGET = 0.965  # the issue's goal for the best setting: median exact success within 500k steps
+
+
+def _child(setting: str, seeds: list[int], steps: int, chunk: int, queue) -> None:
+    from vcrl.backends import LabyrinthBackend
+    from vcrl.icrl.loop import derive_seed
+    from vcrl.verify import subsystem_success
+
+    be = LabyrinthBackend("labyrinth", ppo=SETTINGS[setting][0])
+    sigma = be.capability_bounds()["c4"]
+    k = be.spec.names.index("c4")
+    sub = be.spec.subsystem("c4")
+    out = []
+    t0 = time.perf_counter()
+    for seed in seeds:
+        policy, curve = None, []
+        while policy is None or be.steps(policy) < steps:
+            policy = be.train("c4", policy, chunk, derive_seed(seed, k, 0))
+            exact = subsystem_success(be.mdp, sub, be.table("c4", policy)).infimum
+            curve.append((be.steps(policy), float(exact)))
+        out.append({"seed": seed, "curve": curve})
+    queue.put(
+        {
+            "setting": setting,
+            "sigma": float(sigma),
+            "runs": out,
+            "wall_s": time.perf_counter() - t0,
+            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        }
+    )
+
+
+def run_setting(setting: str, seeds: list[int], steps: int, chunk: int) -> dict:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_child, args=(setting, seeds, steps, chunk, q))
+    p.start()
+    res = q.get()
+    p.join()
+    return res
+
+
+def summarise(res: dict) -> dict:
+    final = [r["curve"][-1][1] for r in res["runs"]]
+    best = [max(e for _, e in r["curve"]) for r in res["runs"]]
+    first = [next((s for s, e in r["curve"] if e >= TARGET), None) for r in res["runs"]]
+    reached = [s for s in first if s is not None]
+    return {
+        "setting": res["setting"],
+        "seeds": len(final),
+        "median_final": statistics.median(final),
+        "min_final": min(final),
+        "ratio": statistics.median(final) / res["sigma"],
+        "median_best": statistics.median(best),
+        "reached": len(reached),
+        "median_first": statistics.median(reached) if len(reached) * 2 > len(first) else None,
+        "wall_s": res["wall_s"],
+        "rss": res["peak_rss_mib"],
+    }
+
+
+def report(results: list[dict], args) -> str:
+    sigma = results[0]["sigma"]
+    rows = []
+    for res in results:
+        s = summarise(res)
+        rows.append(
+            [
+                f"`{s['setting']}`",
+                SETTINGS[s["setting"]][1],
+                f"{s['median_final']:.4f}",
+                f"{s['min_final']:.4f}",
+                f"{s['ratio']:.3f}",
+                f"{s['median_best']:.4f}",
+                f"{s['reached']}/{s['seeds']}",
+                "-" if s["median_first"] is None else f"{s['median_first']:,}",
+                f"{s['wall_s']:.0f}",
+                f"{s['rss']:.0f}",
+            ]
+        )
+    head = (
+        f"# Learner settings for c4, the labyrinth's lava room\n\n"
+        f"`python benchmarks/bench_c4.py` (seeds {', '.join(map(str, args.seeds))}; {args.steps:,} steps in chunks of "
+        f"{args.chunk:,}; exact success from c4's entry state after each chunk), {time.strftime('%Y-%m-%d')}, "
+        f"on {cpu_model()} (2 cores, no GPU), vcrl {git_rev()}.  sigma* of c4 = {sigma:.4f}; the goal: median "
+        f"exact success >= {TARGET} (optimality ratio >= {TARGET / sigma:.3f}) within {args.steps:,} steps.\n\n"
+    )
+    cols = [
+        "setting",
+        "what",
+        f"exact at {args.steps // 1000}k: median",
+        "min",
+        "optimality ratio (median / sigma*)",
+        "best checkpoint: median",
+        f"seeds >= {TARGET} at a checkpoint",
+        f"steps to {TARGET}: median",
+        "wall s (all seeds)",
+        "peak RSS MiB",
+    ]
+    return head + table(cols, rows) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--settings", nargs="+", choices=list(SETTINGS), default=list(SETTINGS))
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
+    ap.add_argument("--steps", type=int, default=500_000)
+    ap.add_argument("--chunk", type=int, default=50_000)
+    ap.add_argument("--json", metavar="FILE", help="write every curve as JSON")
+    ap.add_argument("--md", metavar="FILE", help="write the markdown report")
+    args = ap.parse_args(argv)
+    results = []
+    for setting in args.settings:
+        res = run_setting(setting, args.seeds, args.steps, args.chunk)
+        print(json.dumps(summarise(res)), flush=True)
+        results.append(res)
+    text = report(results, args)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    if args.md:
+        Path(args.md).write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
