@@ -52,7 +52,7 @@ def analyse(run: Path, summary: dict) -> dict:
     lines = read_lines(run)
     trained = [r for r in lines if r.get("trained") is not None]
     theorem1 = all(r["exact_success"] is None or r["exact_success"] >= r["guaranteed_success"] - 1e-9 for r in lines)
-    gaps = [r["predicted_success"] - r["empirical_success"]["mean"] for r in trained]
+    gaps = [r["predicted_success"] - r["empirical_success"]["mean"] for r in trained if r["empirical_success"]]
     planned = [r["planned_route"] for r in lines]
     refinements = [r["iteration"] for prev, r in zip(lines, lines[1:]) if r["planned_route"] != prev["planned_route"]]
     c4 = summary["subsystems"].get("c4", {})
@@ -79,8 +79,8 @@ def analyse(run: Path, summary: dict) -> dict:
     }
 
 
-def run_seed(seed: int, out: Path, args, config: Path | None) -> dict:
-    run = out / f"seed{seed}"
+def run_seed(seed: int, out: Path, args, config: Path | None, jax_cache: str | None = None, tag: str = "") -> dict:
+    run = out / f"seed{seed}{tag}"
     cmd = [sys.executable, "-m", "vcrl.cli", "run", args.layout, "--seed", str(seed), "--out", str(run), "--json"]
     if args.trainer:
         cmd += ["--trainer", args.trainer]
@@ -88,15 +88,14 @@ def run_seed(seed: int, out: Path, args, config: Path | None) -> dict:
         cmd += ["--config", str(config)]
     if args.no_report:
         cmd.append("--no-report")
-    rc, wall, rss = run_child(
-        cmd, out / f"seed{seed}.json", out / f"seed{seed}.log", child_env(args.jax_cache), args.timeout
-    )
+    log, js = out / f"seed{seed}{tag}.log", out / f"seed{seed}{tag}.json"
+    rc, wall, rss = run_child(cmd, js, log, child_env(jax_cache or args.jax_cache), args.timeout)
     row = {"seed": seed, "exit": rc, "process_wall_s": wall, "peak_rss_mib": rss, "run": str(run)}
     if rc != 0:
-        tail = (out / f"seed{seed}.log").read_text().strip().splitlines()[-3:]
+        tail = log.read_text().strip().splitlines()[-3:]
         row |= {"status": "error", "reason": " | ".join(tail)}
         return row
-    s = json.loads((out / f"seed{seed}.json").read_text())
+    s = json.loads(js.read_text())
     row |= {
         "status": s["status"],
         "reason": s["reason"],
@@ -114,7 +113,7 @@ def run_seed(seed: int, out: Path, args, config: Path | None) -> dict:
     return row
 
 
-def run_monolithic(out: Path, args, config: Path | None) -> dict:
+def run_monolithic(out: Path, args, config: Path | None, seed: int) -> dict:
     cmd = [
         sys.executable,
         "-m",
@@ -125,15 +124,16 @@ def run_monolithic(out: Path, args, config: Path | None) -> dict:
         "--max-steps",
         str(args.mono_max_steps),
         "--seed",
-        str(args.mono_seed),
+        str(seed),
         "--json",
     ]
     if config is not None:
         cmd += ["--config", str(config)]
-    rc, wall, rss = run_child(cmd, out / "monolithic.json", out / "monolithic.log", child_env(args.jax_cache), None)
-    row = {"exit": rc, "process_wall_s": wall, "peak_rss_mib": rss, "max_steps": args.mono_max_steps}
+    js, log = out / f"monolithic{seed}.json", out / f"monolithic{seed}.log"
+    rc, wall, rss = run_child(cmd, js, log, child_env(args.jax_cache), None)
+    row = {"seed": seed, "exit": rc, "process_wall_s": wall, "peak_rss_mib": rss, "max_steps": args.mono_max_steps}
     if rc == 0:
-        m = json.loads((out / "monolithic.json").read_text())
+        m = json.loads(js.read_text())
         row |= {k: m.get(k) for k in ("status", "total_steps", "exact_success", "wall_time_s", "delta")}
     else:
         row["status"] = "error"
@@ -151,7 +151,18 @@ def route_name(path: list[str]) -> str:
     return "-".join(path) or "(none)"
 
 
-def report(rows: list[dict], mono: dict | None, args, quick: bool) -> str:
+def same_result(a: dict, b: dict) -> bool:
+    """Whether two runs of one seed agree: status, iterations, steps, route and guaranteed success (1e-9)."""
+    keys = ("status", "iterations", "total_steps", "path")
+    return all(a.get(k) == b.get(k) for k in keys) and abs(a.get("guaranteed", 0) - b.get("guaranteed", 0)) <= 1e-9
+
+
+def median_at_bound(rows: list[dict], bound: int) -> float:
+    """Median training steps with every run not satisfied counted at `bound`."""
+    return statistics.median(r["total_steps"] if r.get("status") == "satisfied" else bound for r in rows)
+
+
+def report(rows: list[dict], mono: list[dict], args, quick: bool) -> str:
     parts = []
     per_seed = []
     for r in rows:
@@ -160,6 +171,7 @@ def report(rows: list[dict], mono: dict | None, args, quick: bool) -> str:
                 [
                     r["seed"],
                     "error",
+                    "-",
                     "-",
                     "-",
                     fmt(r["process_wall_s"], 1),
@@ -180,7 +192,8 @@ def report(rows: list[dict], mono: dict | None, args, quick: bool) -> str:
                 r["status"],
                 fmt(r["iterations"]),
                 fmt(r["total_steps"]),
-                fmt(r["process_wall_s"], 1),
+                fmt(r["estimation_steps"]),
+                fmt(r["process_wall_s"], 1) + (f" / {r['warm_wall_s']:.1f}" if "warm_wall_s" in r else ""),
                 fmt(r["peak_rss_mib"], 0),
                 route_name(r["first_plan"]),
                 ",".join(map(str, r["refinement_iterations"])) or "none",
@@ -199,7 +212,8 @@ def report(rows: list[dict], mono: dict | None, args, quick: bool) -> str:
                 "status",
                 "iterations",
                 "training steps",
-                "wall s",
+                "estimation steps",
+                "wall s" + (" (cold / warm cache)" if any("warm_wall_s" in r for r in rows) else ""),
                 "peak RSS MiB",
                 "first plan",
                 "refined at",
@@ -232,9 +246,31 @@ def report(rows: list[dict], mono: dict | None, args, quick: bool) -> str:
         *[[f"{k}", f"{len(v)}"] for k, v in sorted(statuses.items())],
         ["training steps: median / max", f"{fmt(int(statistics.median(steps)))} / {fmt(max(steps))}" if steps else "-"],
         [
+            "estimation steps: median",
+            fmt(int(statistics.median(r["estimation_steps"] for r in ok))) if ok else "-",
+        ],
+        [
+            "environment interactions (training + estimation): median",
+            fmt(int(statistics.median(r["total_steps"] + r["estimation_steps"] for r in ok))) if ok else "-",
+        ],
+        [
             "wall time s (whole process): median / max",
             f"{statistics.median(walls):.1f} / {max(walls):.1f}" if walls else "-",
         ],
+        *(
+            [
+                [
+                    "wall time s, warm compilation cache (whole process): median / max",
+                    f"{statistics.median(warm):.1f} / {max(warm):.1f}",
+                ],
+                [
+                    "warm run's result identical to the cold run's (status, iterations, steps, route, guarantee)",
+                    f"{sum(r['warm_identical'] for r in rows if 'warm_identical' in r)} of {len(warm)}",
+                ],
+            ]
+            if (warm := [r["warm_wall_s"] for r in rows if "warm_wall_s" in r])
+            else []
+        ),
         ["loop wall time s: median", f"{statistics.median([r['loop_wall_s'] for r in ok]):.1f}" if ok else "-"],
         [
             "iterations: median / max",
@@ -256,23 +292,50 @@ def report(rows: list[dict], mono: dict | None, args, quick: bool) -> str:
     if reasons:
         parts.append("### Runs not satisfied\n\n" + table(["seed", "status", "reason"], reasons))
 
-    if mono is not None:
+    if mono:
+        bound = mono[0]["max_steps"]
         parts.append(
             "### Monolithic PPO baseline\n\n"
             + table(
-                ["status", "training steps", "max steps", "exact success", "wall s", "peak RSS MiB"],
+                ["seed", "status", "training steps", "max steps", "exact success", "wall s", "peak RSS MiB"],
                 [
                     [
-                        mono.get("status"),
-                        fmt(mono.get("total_steps")),
-                        fmt(mono["max_steps"]),
-                        fmt(mono.get("exact_success")),
-                        fmt(mono["process_wall_s"], 1),
-                        fmt(mono["peak_rss_mib"], 0),
+                        m["seed"],
+                        m.get("status"),
+                        fmt(m.get("total_steps")),
+                        fmt(m["max_steps"]),
+                        fmt(m.get("exact_success")),
+                        fmt(m["process_wall_s"], 1),
+                        fmt(m["peak_rss_mib"], 0),
                     ]
+                    for m in mono
                 ],
             )
         )
+        same = [r for r in ok if r["seed"] in {m["seed"] for m in mono}]
+        if same:
+            ic, mo = median_at_bound(same, bound), median_at_bound(mono, bound)
+            parts.append(
+                f"On seeds {', '.join(str(m['seed']) for m in mono)}, runs not satisfied counted at the monolithic "
+                f"bound of {bound:,} steps:\n\n"
+                + table(
+                    ["method", "satisfied", "training steps: median", "ICRL / monolithic"],
+                    [
+                        [
+                            "ICRL",
+                            f"{sum(r['status'] == 'satisfied' for r in same)} / {len(same)}",
+                            fmt(int(ic)),
+                            f"{ic / mo:.2f}",
+                        ],
+                        [
+                            "monolithic PPO",
+                            f"{sum(m.get('status') == 'satisfied' for m in mono)} / {len(mono)}",
+                            fmt(int(mo)),
+                            "",
+                        ],
+                    ],
+                )
+            )
 
     if quick or args.trainer == "optimal" or args.config or args.layout != "labyrinth":
         parts.append(
@@ -301,6 +364,29 @@ def report(rows: list[dict], mono: dict | None, args, quick: bool) -> str:
             ["Theorem 1 on every iteration", "", fmt(theorem1)],
         ]
         parts.append("### Goals (issue 5)\n\n" + table(["goal", "measured", "met"], goals))
+        warm = [r["warm_wall_s"] for r in rows if "warm_wall_s" in r]
+        goals14 = [
+            [
+                "every seed satisfied",
+                f"{len(statuses.get('satisfied', []))} of {len(rows)}",
+                fmt(len(statuses.get("satisfied", [])) == len(rows)),
+            ],
+            [
+                "median training steps ≤ 400k",
+                fmt(int(statistics.median(steps))),
+                fmt(statistics.median(steps) <= 400_000),
+            ],
+            ["max training steps ≤ 600k", fmt(max(steps)), fmt(max(steps) <= 600_000)],
+        ]
+        if warm:
+            goals14.append(
+                [
+                    "median wall ≤ 25 s, warm compilation cache (cold beside it)",
+                    f"{statistics.median(warm):.1f} s (cold {statistics.median(walls):.1f} s)",
+                    fmt(statistics.median(warm) <= 25.0),
+                ]
+            )
+        parts.append("### Goals (issue 14)\n\n" + table(["goal", "measured", "met"], goals14))
     return "\n\n".join(parts) + "\n"
 
 
@@ -322,7 +408,13 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         help=f"monolithic step bound (default {PAPER_MONOLITHIC_STEPS:,}; 1M with --quick)",
     )
-    ap.add_argument("--mono-seed", type=int, default=0)
+    ap.add_argument("--mono-seeds", type=int, nargs="+", default=[0], help="monolithic seeds (default 0)")
+    ap.add_argument(
+        "--warm",
+        action="store_true",
+        help="also run every seed with a warm JAX compilation cache (filled by one unmeasured run first), right "
+        "after its cold run, and check that both give the same result",
+    )
     ap.add_argument("--out", help="directory for the run directories (default: a new temporary directory, kept)")
     ap.add_argument(
         "--jax-cache", help="a JAX compilation cache directory for the children (default: none, cold compiles)"
@@ -355,8 +447,15 @@ def main(argv: list[str] | None = None) -> int:
         file=sys.stderr,
     )
     rows = []
+    cache = None
+    if args.warm:
+        cache = str(out / "jax-cache")
+        run_seed(seeds[0], out, args, config, cache, "-warmup")  # fills the cache; not measured
     for seed in seeds:
         row = run_seed(seed, out, args, config)
+        if cache is not None and row["status"] != "error":
+            warm = run_seed(seed, out, args, config, cache, "-warm")
+            row |= {"warm_wall_s": warm["process_wall_s"], "warm_identical": same_result(row, warm)}
         rows.append(row)
         print(
             f"seed {seed}: {row['status']} after {row.get('iterations', '-')} iterations, "
@@ -370,18 +469,21 @@ def main(argv: list[str] | None = None) -> int:
         keep.mkdir(parents=True, exist_ok=True)
         for name in ("config.yaml", "iterations.jsonl", "summary.json"):
             shutil.copyfile(Path(rows[0]["run"]) / name, keep / name)
-    mono = None
+    mono = []
     if args.monolithic:
         if args.mono_max_steps < PAPER_MONOLITHIC_STEPS:
             print(
                 f"note: the monolithic bound {args.mono_max_steps:,} is below the paper's {PAPER_MONOLITHIC_STEPS:,} steps",
                 file=sys.stderr,
             )
-        mono = run_monolithic(out, args, config)
-        print(
-            f"monolithic: {mono.get('status')} after {fmt(mono.get('total_steps'))} steps, {mono['process_wall_s']:.1f} s",
-            file=sys.stderr,
-        )
+        for seed in args.mono_seeds:
+            m = run_monolithic(out, args, config, seed)
+            mono.append(m)
+            print(
+                f"monolithic seed {seed}: {m.get('status')} after {fmt(m.get('total_steps'))} steps, "
+                f"{m['process_wall_s']:.1f} s",
+                file=sys.stderr,
+            )
 
     print(report(rows, mono, args, args.quick))
     if args.json:
