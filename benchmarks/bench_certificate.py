@@ -19,6 +19,7 @@ import platform
 import time
 from pathlib import Path
 
+from common import PAPER_LOOP
 from scipy.stats import beta
 
 REPO = Path(__file__).resolve().parent.parent
@@ -31,6 +32,7 @@ LOOP = {
     "capability_bounds": False,
     "certify_margin": 0.02,
     "confidence": 0.95,
+    **PAPER_LOOP,
 }
 
 

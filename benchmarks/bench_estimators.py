@@ -23,6 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from common import paper_config
+
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -41,10 +43,9 @@ def run(seed: int, mode: str, root: Path) -> dict:
         "--json",
         "--no-report",
     ]
-    if mode == "rollouts":
-        cfg = root / "rollouts.yaml"
-        cfg.write_text("loop: {estimator: rollouts}\n")
-        cmd += ["--config", str(cfg)]
+    # Algorithm 1's schedule and rollouts (common.PAPER_LOOP): the committed results predate the adaptive default
+    cfg = paper_config(root / f"{mode}.yaml", {"estimator": "rollouts"} if mode == "rollouts" else {})
+    cmd += ["--config", str(cfg)]
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=REPO)

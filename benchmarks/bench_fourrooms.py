@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 import yaml
-from common import REPO, child_env, cpu_model, fmt, git_rev, replay_route, run_child, table
+from common import REPO, child_env, cpu_model, fmt, git_rev, paper_config, replay_route, run_child, table
 
 SYSTEM = REPO / "examples" / "fourrooms.yaml"
 SHORT = ["start_to_south", "south_to_goal"]
@@ -73,6 +73,10 @@ def run_seed(seed: int, out: Path, args) -> dict:
     run = out / f"seed{seed}"
     cmd = [sys.executable, "-m", "vcrl.cli", "run", str(SYSTEM), "--seed", str(seed), "--out", str(run), "--json"]
     cmd += ["--no-report"] + (["--trainer", args.trainer] if args.trainer else [])
+    cmd += [
+        "--config",
+        str(paper_config(out / "paper-loop.yaml")),
+    ]  # the committed results predate the adaptive default
     rc, wall, rss = run_child(cmd, out / f"seed{seed}.json", out / f"seed{seed}.log", child_env(), args.timeout)
     row: dict = {"seed": seed, "exit": rc, "process_wall_s": wall, "peak_rss_mib": rss, "run": str(run)}
     if rc != 0:

@@ -218,7 +218,9 @@ def main() -> None:
         print(
             f"  end to end: vcrl run labyrinth-pixels --seed {args.seed} --out {out} ...", file=sys.stderr, flush=True
         )
-        raw["e2e"] = end_to_end(out, args.seed, [])
+        # Algorithm 1's schedule and rollouts: the committed results predate the adaptive default
+        cfg = Path(__file__).resolve().parent / "paper-loop.yaml"
+        raw["e2e"] = end_to_end(out, args.seed, ["--config", str(cfg)])
         raw["e2e"]["dir"] = str(out)
     raw["load_after"] = os.getloadavg()
 

@@ -35,7 +35,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from common import REPO, cpu_model
+from common import PAPER_LOOP, REPO, cpu_model
 
 sys.path.insert(0, str(REPO / "tests"))
 
@@ -116,7 +116,7 @@ def run_rows(args, tmp: Path, env: dict, rows: list[Row]) -> None:
     rows.append(row)
 
     if args.ppo_moments:
-        cfg = write_yaml(tmp / "ppo.yaml", {"ppo": PPO, "loop": PPO_LOOP})
+        cfg = write_yaml(tmp / "ppo.yaml", {"ppo": PPO, "loop": {**PPO_LOOP, **PAPER_LOOP}})
         base = ["run", TWO_ROOMS, "--config", cfg, "--no-report", "--json"]
         ppo_ref = tmp / "ppo-ref"
         t_ppo = timed([*base, "--out", ppo_ref], env)

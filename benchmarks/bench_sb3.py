@@ -32,7 +32,7 @@ import threading
 import time
 from pathlib import Path
 
-from common import REPO, child_env, cpu_model, run_child
+from common import REPO, child_env, cpu_model, paper_config, run_child
 
 
 def load_average() -> float:
@@ -79,7 +79,9 @@ def run_one(trainer: str, seed: int, out: Path, args) -> dict:
     name = f"{trainer.replace(':', '-')}-seed{seed}"
     run = out / name
     cmd = [sys.executable, "-m", "vcrl.cli", "run", args.layout, "--trainer", trainer, "--seed", str(seed)]
-    cmd += ["--out", str(run), "--json", "--no-report"] + (["--config", args.config] if args.config else [])
+    # default: Algorithm 1's schedule and rollouts (the committed results predate the adaptive default)
+    config = args.config or str(paper_config(out / "paper-loop.yaml"))
+    cmd += ["--out", str(run), "--json", "--no-report", "--config", config]
     print(f"bench_sb3: {' '.join(cmd[3:])}", file=sys.stderr, flush=True)
     rc, wall, rss = run_child(cmd, out / f"{name}.json", out / f"{name}.log", child_env(), args.timeout)
     row = {"trainer": trainer, "seed": seed, "exit": rc, "process_wall_s": wall, "peak_rss_mib": rss}

@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import child_env, cpu_model, git_rev, run_child, table
+from common import child_env, cpu_model, git_rev, paper_config, run_child, table
 
 KEYS = ("status", "iterations", "total_steps", "path", "guaranteed_success")
 
@@ -30,6 +30,10 @@ KEYS = ("status", "iterations", "total_steps", "path", "guaranteed_success")
 def one(tmp: Path, name: str, cache: Path) -> dict:
     run = tmp / name
     cmd = [sys.executable, "-m", "vcrl.cli", "run", "labyrinth", "--out", str(run), "--json", "--no-report"]
+    cmd += [
+        "--config",
+        str(paper_config(tmp / "paper-loop.yaml")),
+    ]  # the committed results predate the adaptive default
     rc, wall, rss = run_child(cmd, tmp / f"{name}.json", tmp / f"{name}.log", child_env(str(cache)))
     if rc != 0:
         raise SystemExit(f"{name} failed: {(tmp / f'{name}.log').read_text()[-500:]}")

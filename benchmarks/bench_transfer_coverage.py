@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 from bench_certificate import interval
-from common import REPO, cpu_model, git_rev, table
+from common import PAPER_LOOP, REPO, cpu_model, git_rev, table
 
 HORIZON = 11
 LOOP = {
@@ -47,6 +47,7 @@ LOOP = {
     "certify_margin": 0.02,
     "confidence": 0.95,
     "max_certifications": 6,
+    **PAPER_LOOP,
 }
 
 

@@ -8,7 +8,19 @@ import subprocess
 import time
 from pathlib import Path
 
+import yaml
+
 REPO = Path(__file__).resolve().parent.parent
+# Algorithm 1's schedule and rollouts (benchmarks/paper-loop.yaml).  The benchmarks whose committed results
+# predate vcrl's adaptive default (issue 14) run with these, so that they reproduce those results;
+# bench_icrl and bench_schedule measure the defaults against them.
+PAPER_LOOP: dict = yaml.safe_load((REPO / "benchmarks" / "paper-loop.yaml").read_text())["loop"]
+
+
+def paper_config(path: Path, loop: dict | None = None, **sections) -> Path:
+    """Write a `vcrl run --config` file with PAPER_LOOP (plus `loop` and other sections) to `path`."""
+    path.write_text(yaml.safe_dump({**sections, "loop": {**PAPER_LOOP, **(loop or {})}}))
+    return path
 
 
 def child_env(jax_cache: str | None = None) -> dict:

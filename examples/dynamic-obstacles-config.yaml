@@ -2,6 +2,7 @@
 #   vcrl run examples/dynamic-obstacles.yaml --config examples/dynamic-obstacles-config.yaml
 trainer: sb3:PPO
 loop:
+  schedule: paper          # Algorithm 1: benchmarks/results/dynamic-obstacles.md predates the adaptive default
   n_train: 25000
   n_max: 150000
   estimate_rollouts: 200

@@ -47,8 +47,13 @@ BLOCK = re.compile(
 
 def md_tables(path: Path) -> list[list[dict[str, str]]]:
     """Every markdown table of a results file, as rows of {header: cell}."""
+    return md_tables_text(path.read_text())
+
+
+def md_tables_text(text: str) -> list[list[dict[str, str]]]:
+    """Every markdown table of a piece of a results file, as rows of {header: cell}."""
     tables, current, header = [], [], None
-    for line in path.read_text().splitlines() + [""]:
+    for line in text.splitlines() + [""]:
         if line.startswith("|"):
             cells = [c.strip() for c in line.strip().strip("|").split("|")]
             if header is None:
@@ -89,45 +94,40 @@ def records_digest() -> str:
 
 
 def block_labyrinth() -> str:
-    """What `vcrl run labyrinth` does over seeds 0-9, from icrl-10-seeds.md and monolithic.md."""
-    per_seed, summary = md_tables(RESULTS / "icrl-10-seeds.md")[:2]
+    """What `vcrl run labyrinth` does over seeds 0-9 (icrl-10-seeds.md), against Algorithm 1 (schedule.md) and
+    the monolithic baseline (icrl-10-seeds.md's seeds 0-4; the 30M-step runs in monolithic.md)."""
+    tables = md_tables(RESULTS / "icrl-10-seeds.md")
+    per_seed, summary = tables[:2]
     n = len(per_seed)
     satisfied = sum(r["status"] == "satisfied" for r in per_seed)
-    c4 = {int(r["seed"]): number(r["c4 exact / σ*"]) for r in per_seed}
+    first = sorted({r["first plan"] for r in per_seed})
+    final = sorted({r["final route"] for r in per_seed})
     sigma = number(per_seed[0]["c4 exact / σ*"].split("/")[1])
-    learned = [v for v in c4.values() if v > 0.5]
-    stuck = sorted(s for s, v in c4.items() if v <= 0.5)
-    capped = all("capped" in r["c4 exact / σ*"] for r in per_seed)
-    first = {r["first plan"] for r in per_seed}
-    final = {r["final route"] for r in per_seed}
     steps_med, steps_max = quantity(summary, "training steps: median / max").split(" / ")
-    wall_med = quantity(summary, "wall time s (whole process): median / max").split(" / ")[0]
-    mono = [r for r in md_tables(RESULTS / "monolithic.md")[0] if r["variant"].startswith("default")]
-    mono_ok = [r for r in mono if r["status"] == "satisfied"]
-    mono_steps = sorted(number(r["training steps"]) for r in mono_ok)
-    mono_fail = [r for r in mono if r["status"] != "satisfied"]
-    mono_final = [f"{number(r['exact task success']):.2f}" for r in mono_fail]
-    stuck_text = (
-        f"; on seed{'s' if len(stuck) > 1 else ''} {', '.join(map(str, stuck))} PPO never solves c4 (exact "
-        f"{', '.join(f'{c4[s]:.4f}' for s in stuck)})"
-        if stuck
-        else ""
-    )
+    est_med = quantity(summary, "estimation steps: median")
+    cold = quantity(summary, "wall time s (whole process): median / max").split(" / ")[0]
+    warm = quantity(summary, "wall time s, warm compilation cache (whole process): median / max").split(" / ")[0]
+    paper = next(r for r in md_tables(RESULTS / "schedule.md")[1] if r["schedule"] == "paper")
+    versus = next(t for t in tables if t and "method" in t[0])
+    icrl, mono = versus[0], versus[1]
+    mono_bound = re.search(r"monolithic bound of ([\d,]+) steps", (RESULTS / "icrl-10-seeds.md").read_text())
     return (
-        f"On the built-in labyrinth with the paper's PPO settings the run behaves as the paper describes: the first "
-        f"plan takes the {'/'.join(sorted(first))} route c0, c4, c5, c9; PPO gets c4 (the lava room) to "
-        f"{min(learned):.2f}-{max(learned):.2f} on {len(learned)} of {n} seeds{stuck_text}, against a "
-        f"requirement of 0.987 and sigma* = {sigma:.4f} (the best any policy can do); c4 is "
-        f"{'capped on every seed' if capped else 'capped'} after N_max = 500k steps, the refinement moves to the "
-        f"{'/'.join(sorted(final))} route c1, c3, c8, c10, c11, and the run ends `satisfied`.  Over seeds 0-{n - 1} on "
-        f"a 2-core CPU: {satisfied} of {n} satisfied, median {steps_med} training steps (max {steps_max}), median "
-        f"{wall_med} s wall time for the whole process (`benchmarks/bench_icrl.py`; table in "
-        f"`benchmarks/results/icrl-10-seeds.md`).  The monolithic PPO baseline (`vcrl baseline monolithic "
-        f"labyrinth`, 1600-step episodes) is bimodal here: {len(mono_ok)} of {len(mono)} seeds reach 0.95 within "
-        f"{mono_steps[0] / 1e3:,.0f}k-{mono_steps[-1] / 1e3:,.0f}k steps; the other {len(mono_fail)} are still below it "
-        f"after {number(mono_fail[0]['training steps']) / 1e6:.0f}M steps "
-        f"({' and '.join(mono_final)}) "
-        f"(`benchmarks/results/monolithic.md`).\n"
+        f"On the built-in labyrinth with the paper's PPO settings and the default schedule (`adaptive`), the first "
+        f"plan takes the {'/'.join(first)} route c1, c3, c8, c10, c11 on every seed: c4, the lava room of the "
+        f"left route, has sigma* = {sigma:.4f}, which leaves no headroom for the 0.984 that route would ask of it.  "
+        f"Over seeds 0-{n - 1} on a 2-core CPU: {satisfied} of {n} satisfied, all on the {'/'.join(final)} route, "
+        f"median {steps_med} training steps (max {steps_max}) and {est_med} estimation steps, median {warm} s wall "
+        f"time for the whole process with a warm compilation cache ({cold} s cold; `benchmarks/bench_icrl.py "
+        f"--warm`, table in `benchmarks/results/icrl-10-seeds.md`).  Algorithm 1 as published (`loop.schedule: "
+        f"paper`) behaves as the paper describes: it plans the left route first, PPO gets c4 to 0.93 at best, c4 is "
+        f"capped after N_max = 500k steps, and the refinement moves to the right route; that costs median "
+        f"{paper['training steps: median']} training steps (max {paper['max']}; `benchmarks/results/schedule.md`).  "
+        f"The monolithic PPO baseline (`vcrl baseline monolithic labyrinth`, 1600-step episodes, bounded at "
+        f"{mono_bound.group(1) if mono_bound else '?'} steps, failures counted at the bound) satisfies "
+        f"{mono['satisfied'].replace(' ', '')} of seeds 0-4 with median {mono['training steps: median']} steps; "
+        f"ICRL satisfies {icrl['satisfied'].replace(' ', '')} with median {icrl['training steps: median']} "
+        f"({icrl['ICRL / monolithic']}x monolithic's).  Given 30M steps, monolithic's two failing seeds stay "
+        f"below 0.95 (`benchmarks/results/monolithic.md`).\n"
     )
 
 
@@ -154,7 +154,8 @@ def block_estimators() -> str:
     by = {r["mode"]: r for r in rows}
     ex, ro = by["exact"], by["rollouts"]
     return (
-        f"On the labyrinth over seeds 0-9 (`benchmarks/results/estimators.md`) both estimators end satisfied "
+        f"On the labyrinth over seeds 0-9 (`benchmarks/results/estimators.md`, Algorithm 1's schedule) both "
+        f"estimators end satisfied "
         f"({ex['satisfied']} exact, {ro['satisfied']} rollouts), with median {ro['median training']} training "
         f"steps in rollouts mode (exact: {ex['median training']}) and a median {ro['median certification']} "
         f"certification rollout steps; every certified bound lay below the exact value "
@@ -247,7 +248,7 @@ def block_startup() -> str:
     whole, first = rows["whole process, s (median)"], rows["first iteration, s (median)"]
     cpu = re.search(r", on (.+?) \(\d+ cores", (RESULTS / "startup.md").read_text())
     return (
-        f"  `vcrl run labyrinth` on {cpu.group(1) if cpu else 'the benchmark machine'} "
+        f"  `vcrl run labyrinth` under Algorithm 1's schedule on {cpu.group(1) if cpu else 'the benchmark machine'} "
         f"(`benchmarks/results/startup.md`): {whole['cold']} s cold, {whole['warm']} s warm for the whole process "
         f"(first iteration {first['cold']} s against {first['warm']} s); the rest is training.\n"
     )
@@ -342,6 +343,60 @@ def block_schedule() -> str:
     return "\n".join(lines) + "\n"
 
 
+def _sections(path: Path) -> list[tuple[str, str]]:
+    """A results file's `## NAME` sections: (name, text)."""
+    parts = re.split(r"^## (\S+)\n", path.read_text(), flags=re.M)
+    return list(zip(parts[1::2], parts[2::2], strict=True))
+
+
+def block_suite() -> str:
+    """The schedule suite (examples/suite), paper against the default, and the optimism screening."""
+    path = RESULTS / "schedule-suite.md"
+    cpu = re.search(r", on (.+?) \(\d+ cores", path.read_text())
+    seeds = re.search(r"seeds ([\d, ]+);", path.read_text())
+    lines = [
+        f"The suite layouts (`examples/suite/`), seeds {seeds.group(1) if seeds else '?'} on "
+        f"{cpu.group(1) if cpu else 'the benchmark machine'} (`benchmarks/results/schedule-suite.md`):",
+        "",
+        "| layout | schedule | satisfied | training steps: median / max | estimation steps: median | "
+        "interactions: median | wall s: median | final routes |",
+        "|---|---|---:|---:|---:|---:|---:|---|",
+    ]
+    for name, text in _sections(path):
+        for r in md_tables_text(text)[1]:
+            lines.append(
+                f"| {name} | {r['schedule']} | {r['satisfied'].replace(' ', '')} | {r['training steps: median']} / "
+                f"{r['max']} | {r['estimation steps: median']} | {r['interactions (sum): median']} | "
+                f"{r['wall s: median']} | {r['final routes']} |"
+            )
+    path = RESULTS / "schedule-optimism.md"
+    seeds = re.search(r"seeds ([\d, ]+);", path.read_text())
+    cells = []
+    for name, text in _sections(path):
+        by = {r["schedule"]: r for r in md_tables_text(text)[1]}
+        cells.append(
+            f"{name} {by['optimism']['training steps: median']} against {by['adaptive']['training steps: median']}"
+        )
+    lines += [
+        "",
+        f"`optimism` was screened on seeds {seeds.group(1) if seeds else '?'} of every layout "
+        f"(`benchmarks/results/schedule-optimism.md`; median training steps, optimism against adaptive): "
+        + "; ".join(cells)
+        + ".",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def block_c4() -> str:
+    """The c4 learner study, from c4-learner.md."""
+    path = RESULTS / "c4-learner.md"
+    rows = md_tables(path)[0]
+    head = list(rows[0])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r[h] for h in head) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
 def block_sb3() -> str:
     """SB3's PPO beside vcrl's JAX PPO on the labyrinth, from sb3-icrl.md."""
     per_run, medians = md_tables(RESULTS / "sb3-icrl.md")[:2]
@@ -351,7 +406,8 @@ def block_sb3() -> str:
     bad = [f"{r['seed']} ({r['status']})" for r in per_run if r["trainer"] == "sb3:PPO" and r["status"] != "satisfied"]
     ratio = number(jax["train steps/s"]) / number(sb3["train steps/s"])
     return (
-        f"On the labyrinth with the paper's settings (`benchmarks/results/sb3-icrl.md`, side by side in one run) "
+        f"On the labyrinth with the paper's settings and Algorithm 1's schedule (`benchmarks/results/sb3-icrl.md`, "
+        f"side by side in one run) "
         f"SB3's PPO trained {ratio:.1f}x slower than vcrl's JAX PPO ({sb3['train steps/s']} against "
         f"{jax['train steps/s']} steps/s, medians) and ended satisfied on {sb3['satisfied']} of {sb3['runs']} seeds "
         f"({', '.join(ok)})" + (f"; not on seed {', '.join(bad)}" if bad else "") + ". " + _sb3_intel()
@@ -482,6 +538,8 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "transfer-coverage": block_transfer_coverage,
     "ball-transfer": block_ball_transfer,
     "schedule": block_schedule,
+    "suite": block_suite,
+    "c4": block_c4,
     "startup": block_startup,
     "sb3": block_sb3,
     "ball": block_ball,

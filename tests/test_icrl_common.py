@@ -288,7 +288,16 @@ def check_run(
         if exact and all(subs[n]["exact"] is not None for n in r["route"]) and r["route"]:
             assert r["exact_success"] == _approx(route_value(r["route"], {n: subs[n]["exact"] for n in r["route"]}))
         emp = r["empirical_success"]
-        assert emp["rollouts"] == rollouts and 0.0 <= emp["lower"] <= emp["mean"] <= emp["upper"] <= 1.0
+        sparse = not statistical and config["loop"]["rollout_checks"] == "changes"
+        k = lines.index(r)
+        if sparse and emp is None:  # composite checks on the first and last line, where the route changes, at caps
+            assert 0 < k < len(lines) - 1 and r["route"] == lines[k - 1]["route"], r["iteration"]
+            assert not subs[r["trained"]]["capped"], r["iteration"]
+        else:
+            assert emp is not None, r["iteration"]
+            assert emp["rollouts"] == rollouts and 0.0 <= emp["lower"] <= emp["mean"] <= emp["upper"] <= 1.0
+        if sparse:  # no rollout estimate: the point estimate is the exact mean over entry states
+            assert all(subs[n]["estimate"] == (subs[n]["exact_mean"] or 0.0) for n in names), r["iteration"]
         if r["trained"] is None:
             continue
         # requirements respect the bounds: p_c >= certified value, p_c <= value of capped ones, p_c <= sigma*

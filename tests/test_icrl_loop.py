@@ -52,13 +52,16 @@ def run_optimal(tmp_path, layout, name, *extra, config: dict | None = None) -> t
     return summary, out
 
 
+PAPER = {"loop": {"schedule": "paper", "rollout_checks": "every"}}  # Algorithm 1 with the paper's rollouts
+
+
 @pytest.fixture(scope="module")
 def labyrinth_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("lab-optimal")
-    return run_optimal(tmp, "labyrinth", "seed0")
+    return run_optimal(tmp, "labyrinth", "seed0", config=PAPER)
 
 
-# ---------------------------------------------------------------- the labyrinth, paper settings
+# ---------------------------------------------------------------- the labyrinth, paper settings (Algorithm 1)
 
 
 def test_labyrinth_optimal_invariants(labyrinth_run):
@@ -100,10 +103,10 @@ def test_labyrinth_optimal_invariants(labyrinth_run):
 
 def test_same_seed_same_run_and_other_seed(labyrinth_run, tmp_path):
     s0, run0 = labyrinth_run
-    again, run_again = run_optimal(tmp_path, "labyrinth", "seed0-again")
+    again, run_again = run_optimal(tmp_path, "labyrinth", "seed0-again", config=PAPER)
     assert strip_times(again) == strip_times(s0)
     assert_same_run(run0, run_again)
-    s1, _ = run_optimal(tmp_path, "labyrinth", "seed1", "--seed", "1")
+    s1, _ = run_optimal(tmp_path, "labyrinth", "seed1", "--seed", "1", config=PAPER)
     assert s1["seed"] == 1
     # the oracle's training ignores the seed; the rollouts of the estimates do not
     assert [v["estimate"] for v in s1["subsystems"].values()] != [v["estimate"] for v in s0["subsystems"].values()]
@@ -232,7 +235,8 @@ def test_resume_after_random_sigkills_equals_uninterrupted(labyrinth_run, tmp_pa
     rng = random.Random(20240605)
     env = cli_env()
     kills = 0
-    args = ["run", "labyrinth", "--trainer", "optimal", "--out", out, "--no-report"]
+    config = write_yaml(tmp_path / "paper.yaml", PAPER)  # the reference's configuration
+    args = ["run", "labyrinth", "--trainer", "optimal", "--out", out, "--no-report", "--config", config]
     for attempt in range(3):
         proc = subprocess.Popen(vcrl_cmd(*args), cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         # wait until the run directory exists (after imports), then kill at a random moment of the loop

@@ -16,9 +16,15 @@ PLOTS = ("success", "schedule", "route")
 
 @pytest.fixture(scope="module")
 def labyrinth_run(tmp_path_factory):
-    """The labyrinth with the optimal trainer (value-iteration policies): it ends `satisfied`."""
-    out = tmp_path_factory.mktemp("report") / "lab"
-    rc, _, err = main_inprocess("run", "labyrinth", "--trainer", "optimal", "--out", out, "--json", "--no-report")
+    """The labyrinth with the optimal trainer (value-iteration policies) under Algorithm 1's schedule, which
+    refines from the left route to the right one: it ends `satisfied`."""
+    tmp = tmp_path_factory.mktemp("report")
+    cfg = tmp / "paper.yaml"
+    cfg.write_text("loop: {schedule: paper}\n")
+    out = tmp / "lab"
+    rc, _, err = main_inprocess(
+        "run", "labyrinth", "--trainer", "optimal", "--out", out, "--json", "--no-report", "--config", cfg
+    )
     assert rc == 0, err
     return out
 

@@ -1,4 +1,4 @@
-"""ICRL's loop parameters (defaults: the paper's)."""
+"""ICRL's loop parameters (defaults: the paper's, except the schedule and the rollout checks)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,9 @@ ROLLOUT_CHECKS = ("every", "changes")
 
 @dataclass(frozen=True)
 class ICRLConfig:
-    """Loop parameters; defaults are the paper's (N_train 50k, N_max 500k, delta from the task: 0.05)."""
+    """Loop parameters.  The paper's N_train 50k, N_max 500k and delta from the task (0.05); `schedule: paper` and
+    `rollout_checks: every` give Algorithm 1 exactly, and the defaults (adaptive, changes) reach the same
+    guarantees in fewer steps (benchmarks/results/schedule*.md)."""
 
     n_train: int = 50_000
     n_max: int = 500_000
@@ -32,10 +34,11 @@ class ICRLConfig:
     # when every route subsystem exceeds its certification requirement by certify_margin (vcrl.verify.certify)
     certify_margin: float = 0.005
     max_certifications: int = 20  # attempts before the run ends budget_exhausted
-    # what the decomposition may ask for (vcrl.icrl.schedule): paper (Algorithm 1), headroom, stall or adaptive
-    schedule: str = "paper"
+    # what the decomposition may ask for (vcrl.icrl.schedule): adaptive (the default: headroom and stall), paper
+    # (Algorithm 1), headroom, stall or optimism
+    schedule: str = "adaptive"
     headroom: float = 2.0  # headroom, adaptive: p_c <= 1 - (1 + headroom) (1 - sigma*_c)
-    stall_trainings: int = 2  # stall, adaptive: converged when the last this many trainings ...
+    stall_trainings: int = 2  # stall, adaptive: converged when the last this many trainings (optimism: gain window)
     stall_epsilon: float = 0.01  # ... raised the value by less than this
     # exact estimator only: which rollouts are drawn (they inform, they certify nothing there).  "every": the
     # paper's, a rollout estimate per training and a composite check per iteration; "changes": the subsystem's

@@ -493,9 +493,10 @@ class ICRL:
         """Replan on the planning values and evaluate the composition (the curves of Figure 4).
 
         The composite rollouts (the empirical check) run in every iteration, except with the exact estimator
-        and `rollout_checks: changes`: there they run when the route changes, on the first and the last
-        iteration (the guarantee reaches 1 - delta, or the budget is spent), and `empirical_success` is
-        null in between."""
+        and `rollout_checks: changes`: there they run on the first iteration, when the route changes, when
+        the guarantee reaches 1 - delta, when the budget is spent and when a subsystem is capped (after which
+        the run may end infeasible), so the last iteration always has one; `empirical_success` is null in
+        between."""
         cfg, be = self.config, self.backend
         hlm, plan = planned(self.spec, state)
         point = hlm.params({n: state.subsystems[n].estimate for n in hlm.names})
@@ -511,6 +512,7 @@ class ICRL:
             or state.history[-1]["route"] != list(plan.path)
             or plan.value >= 1.0 - self.delta
             or state.total_steps >= cfg.total_budget
+            or (trained is not None and state.subsystems[trained].capped)  # capped now: the plan may end here
         )
         empirical = None
         if check:
