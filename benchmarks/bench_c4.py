@@ -13,6 +13,7 @@ one after the other, JAX on the CPU.
     python benchmarks/bench_c4.py                                 # every setting, seeds 0-9
     python benchmarks/bench_c4.py --settings paper gamma-0.999 --seeds 0 1
     python benchmarks/bench_c4.py --md benchmarks/results/c4-learner.md
+    python benchmarks/bench_c4.py --settings lr-1e-3 --add-to c4.json --json c4.json   # one more setting
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ SETTINGS: dict[str, tuple[dict, str]] = {
     "gamma-0.999": ({"gamma": 0.999}, "discount 0.999: a safe detour costs less than under 0.99"),
     "gamma-1": ({"gamma": 1.0}, "undiscounted: the return is the reach indicator itself"),
     "gamma-0.999-long": ({"gamma": 0.999, "n_steps": 256}, "discount 0.999 and 8 x 256 rollouts"),
+    "lr-1e-3": ({"learning_rate": 1e-3}, "learning rate 1e-3 (4x)"),
+    "entropy-0.05-long": ({"ent_coef": 0.05, "n_steps": 256}, "entropy bonus 0.05 and 8 x 256 rollouts"),
 }
 TARGET = 0.965  # the issue's goal for the best setting: median exact success within 500k steps
 
@@ -100,7 +103,18 @@ def summarise(res: dict) -> dict:
     }
 
 
-def report(results: list[dict], args) -> str:
+def stationary_reference() -> float:
+    """c4's exact success under vcrl's `optimal` trainer: the greedy policy of finite-horizon value iteration
+    with T_c steps to go, a stationary policy (the kind PPO learns), against sigma*, which may use the clock."""
+    from vcrl.backends import LabyrinthBackend
+    from vcrl.verify import subsystem_success
+
+    be = LabyrinthBackend("labyrinth", trainer="optimal")
+    policy = be.train("c4", None, 1, 0)
+    return float(subsystem_success(be.mdp, be.spec.subsystem("c4"), be.table("c4", policy)).infimum)
+
+
+def report(results: list[dict], args, reference: float) -> str:
     sigma = results[0]["sigma"]
     rows = []
     for res in results:
@@ -124,7 +138,13 @@ def report(results: list[dict], args) -> str:
         f"`python benchmarks/bench_c4.py` (seeds {', '.join(map(str, args.seeds))}; {args.steps:,} steps in chunks of "
         f"{args.chunk:,}; exact success from c4's entry state after each chunk), {time.strftime('%Y-%m-%d')}, "
         f"on {cpu_model()} (2 cores, no GPU), vcrl {git_rev()}.  sigma* of c4 = {sigma:.4f}; the goal: median "
-        f"exact success >= {TARGET} (optimality ratio >= {TARGET / sigma:.3f}) within {args.steps:,} steps.\n\n"
+        f"exact success >= {TARGET} (optimality ratio >= {TARGET / sigma:.3f}) within {args.steps:,} steps."
+        + (
+            " Settings were run in more than one invocation (`--add-to`), one setting per process."
+            if args.add_to
+            else ""
+        )
+        + "\n\n"
     )
     cols = [
         "setting",
@@ -138,7 +158,12 @@ def report(results: list[dict], args) -> str:
         "wall s (all seeds)",
         "peak RSS MiB",
     ]
-    return head + table(cols, rows) + "\n"
+    foot = (
+        f"\nFor scale: vcrl's `optimal` trainer (value iteration, acting greedily with T_c steps to go, a "
+        f"stationary policy like PPO's) reaches {reference:.4f} on c4 (optimality ratio {reference / sigma:.3f}); "
+        f"sigma* itself may need the clock.\n"
+    )
+    return head + table(cols, rows) + "\n" + foot
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -148,14 +173,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=500_000)
     ap.add_argument("--chunk", type=int, default=50_000)
     ap.add_argument("--json", metavar="FILE", help="write every curve as JSON")
+    ap.add_argument(
+        "--add-to",
+        metavar="FILE",
+        help="a --json file of an earlier run (same seeds and steps): report its settings too",
+    )
     ap.add_argument("--md", metavar="FILE", help="write the markdown report")
     args = ap.parse_args(argv)
-    results = []
-    for setting in args.settings:
+    results = json.loads(Path(args.add_to).read_text()) if args.add_to else []
+    done = {r["setting"] for r in results}
+    for setting in (x for x in args.settings if x not in done):
         res = run_setting(setting, args.seeds, args.steps, args.chunk)
         print(json.dumps(summarise(res)), flush=True)
         results.append(res)
-    text = report(results, args)
+    text = report(results, args, stationary_reference())
     print(text)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))

@@ -42,8 +42,8 @@ class ICRLConfig:
     stall_epsilon: float = 0.01  # ... raised the value by less than this
     # exact estimator only: which rollouts are drawn (they inform, they certify nothing there).  "every": the
     # paper's, a rollout estimate per training and a composite check per iteration; "changes": the subsystem's
-    # point estimate is its exact mean over entry states, and the composite check runs when the route changes
-    # and on the last iteration
+    # point estimate is its exact mean over entry states, and the composite check runs on the first iteration,
+    # when the route changes, at a cap and on the last iteration (vcrl.icrl.loop.ICRL._evaluate)
     rollout_checks: str = "changes"
 
     def __post_init__(self):
