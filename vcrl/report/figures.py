@@ -152,7 +152,9 @@ def success_figure(
     ax.lines[-1].set_gid("task-required")
     if history:
         # iterations without a composite check (exact estimator, rollout_checks: changes) carry the last one
-        emp, ex, checked = [], [], []
+        emp: list[dict] = []
+        ex: list[int] = []
+        checked: list[int] = []
         for h in history:
             e = h["empirical_success"] or (emp[-1] if emp else None)
             if e is not None:
