@@ -371,18 +371,13 @@ def block_suite() -> str:
             )
     path = RESULTS / "schedule-optimism.md"
     seeds = re.search(r"seeds ([\d, ]+);", path.read_text())
-    cells = []
-    for name, text in _sections(path):
-        by = {r["schedule"]: r for r in md_tables_text(text)[1]}
-        cells.append(
-            f"{name} {by['optimism']['training steps: median']} against {by['adaptive']['training steps: median']}"
-        )
+    by = {r["schedule"]: r for r in md_tables(path)[1]}
+    opt, ada = by["optimism"], by["adaptive"]
     lines += [
         "",
-        f"`optimism` was screened on seeds {seeds.group(1) if seeds else '?'} of every layout "
-        f"(`benchmarks/results/schedule-optimism.md`; median training steps, optimism against adaptive): "
-        + "; ".join(cells)
-        + ".",
+        f"On the labyrinth (`benchmarks/results/schedule-optimism.md`, seeds {seeds.group(1) if seeds else '?'}, "
+        f"side by side): `optimism` median {opt['training steps: median']} training steps (max {opt['max']}), "
+        f"`adaptive` {ada['training steps: median']} (max {ada['max']}).",
     ]
     return "\n".join(lines) + "\n"
 
