@@ -389,7 +389,8 @@ def block_c4() -> str:
     head = list(rows[0])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r[h] for h in head) + " |" for r in rows]
-    return "\n".join(lines) + "\n"
+    scale = re.search(r"^For scale: .*$", path.read_text(), flags=re.M)
+    return "\n".join(lines) + ("\n\n" + scale.group(0) if scale else "") + "\n"
 
 
 def block_sb3() -> str:

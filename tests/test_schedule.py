@@ -215,3 +215,13 @@ def test_the_suite_layouts_are_as_their_comments_say(layout, hard, short, long):
         assert lengths == [short, long]
     else:
         assert len(lengths) >= 6  # many parallel routes
+
+
+def test_the_config_schema_lists_every_schedule_and_rollout_check():
+    """docs/schemas/config.schema.json is written by hand: it must name what ICRLConfig accepts."""
+    from vcrl.icrl.config import ROLLOUT_CHECKS
+    from vcrl.icrl.schedule import SCHEDULES
+
+    loop = json.loads((REPO / "docs" / "schemas" / "config.schema.json").read_text())["properties"]["loop"]
+    assert loop["properties"]["schedule"]["enum"] == list(SCHEDULES)
+    assert loop["properties"]["rollout_checks"]["enum"] == list(ROLLOUT_CHECKS)

@@ -16,7 +16,7 @@ no route is feasible under them:
   `stall_epsilon` over its last `stall_trainings` trainings is treated as
   converged at its value (the refinement's upper-bound constraint, earlier
   than N_max); it is trained again when every route needs it (the fallback).
-- `adaptive`: both.
+- `adaptive` (the default): both.
 - `optimism`: the route whose remaining gap is cheapest, in trainings: each
   route subsystem's gap under the route's own decomposition (`allocate`),
   divided by its observed gain per training over its last
