@@ -1,6 +1,6 @@
 # Schedule suite 2: the hard room comes late, and only training shows that it is hard.
 # start -> hall1 -> hall2 -> switchback -> goal (5 subsystems) reaches the switchback, a room whose
-# sigma* is 0.9999 but which PPO does not learn, last.  The long way,
+# sigma* is 0.9999 but which PPO learns slowly (after several trainings, or not within N_max), last.  The long way,
 # start -> hall3 -> hall4 -> hall5 -> hall6 -> hall7 -> goal, needs 7 easy subsystems.
 name: late
 rooms: rooms

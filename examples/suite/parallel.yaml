@@ -1,7 +1,7 @@
 # Schedule suite 3: many parallel rooms.  A 3 x 3 grid from the start in the north-west to the goal in
 # the south-east, neighbours connected wherever both have a door: four routes of five subsystems (and
 # longer ones that turn north), through easy rooms, the gauntlet (sigma* below 1) and the switchback
-# (which PPO does not learn; it has only a north and a south door).
+# (which PPO learns slowly; it has only a north and a south door).
 name: parallel
 rooms: rooms
 place:

@@ -1,7 +1,8 @@
-# A room PPO does not learn: the way from the north door to the south door zig-zags between two walls.
+# A room PPO learns slowly: the way from the north door to the south door zig-zags between two walls.
 # Every policy that can reach the exit does so within the horizon (sigma* of n-s is 0.9999), but a
-# random walk from the north door almost never gets there, so PPO (entropy 0) turns deterministic first.
-# Only training shows it: the schedule must notice the stall.
+# random walk from the north door seldom gets there, so PPO (entropy 0) often turns deterministic first
+# (measured: 3 of 10 seeds not within N_max, the others after several trainings, examples/suite/late.yaml).
+# Only training shows it: a schedule must notice the stall, and may give up too early.
 name: switchback
 map: |
   ###D###
