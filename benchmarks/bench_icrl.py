@@ -8,14 +8,18 @@ reason, iterations, training and estimation steps, the route, whether
 exact >= guaranteed held on every iteration (Theorem 1), the gap between the
 predicted and the empirical success, and the behaviour to compare with the
 paper (first plan, c4's cap, refinement, final route).  With --monolithic it
-also runs the monolithic PPO baseline (`vcrl baseline monolithic`, at least
-30M steps by default).  Prints markdown tables; --json FILE keeps the raw rows.
+also runs the monolithic PPO baseline (`vcrl baseline monolithic`, 30M steps by
+default) on each of --mono-seeds, and compares medians on those seeds with
+failures counted at the bound.  With --warm every seed also runs with a warm
+JAX compilation cache, right after its cold run.  Prints markdown tables; --json FILE keeps the raw rows.
 
-    python benchmarks/bench_icrl.py                      # 10 seeds, paper settings (~7 min here)
+    python benchmarks/bench_icrl.py                      # 10 seeds, vcrl's defaults (~4 min here)
     python benchmarks/bench_icrl.py --seeds 0 1          # two seeds
     python benchmarks/bench_icrl.py --quick              # smoke test: 2 seeds, small N_train / N_max
     python benchmarks/bench_icrl.py --monolithic         # plus one monolithic baseline run (seconds to ~15 min)
     python benchmarks/bench_icrl.py --seeds 0 --keep benchmarks/results/labyrinth-seed0   # the README figure's records
+    python benchmarks/bench_icrl.py --warm --monolithic --mono-seeds 0 1 2 3 4 --mono-max-steps 3000000 \
+        --keep benchmarks/results/labyrinth-seed0          # benchmarks/results/icrl-10-seeds.md (issue 14)
 """
 
 from __future__ import annotations
