@@ -68,11 +68,11 @@ from vcrl.hlm import HLM, build_hlm, max_reach
 from vcrl.hlm.planning import Plan
 from vcrl.icrl.backend import Backend, Capability, bounded_backend, exact_backend
 from vcrl.icrl.config import ICRLConfig
-from vcrl.icrl.schedule import soft_spec
+from vcrl.icrl.schedule import scheduled_decomposition
 from vcrl.icrl.state import LoopState, SubsystemRecord
 from vcrl.properties import Reach
 from vcrl.spec import Spec
-from vcrl.synthesis import Decomposition, allocate, decompose
+from vcrl.synthesis import Decomposition, allocate
 from vcrl.verify import composite_success, subsystem_success
 from vcrl.verify.certify import CERTIFY_POWER, SubsystemCertificate, attempt_alpha, rollouts_to_certify
 from vcrl.verify.estimate import clopper_pearson_lower, clopper_pearson_upper, subsystem_confidence
@@ -317,17 +317,9 @@ class ICRL:
     # -- the schedule ------------------------------------------------------------------------
 
     def _decompose(self, spec_i: Spec, state: LoopState) -> tuple[Decomposition, bool]:
-        """The decomposition under the schedule's soft caps (`vcrl.icrl.schedule`) where one is feasible, else
-        under the hard caps alone (Algorithm 1's), which alone can make a run infeasible; (decomposition, soft)."""
-        cfg = self.config
-        if cfg.schedule != "paper":
-            spec_s = soft_spec(
-                spec_i, state, cfg.schedule, cfg.headroom, cfg.stall_trainings, cfg.stall_epsilon, self.task
-            )
-            dec = decompose(spec_s, self.task, cfg.solver)
-            if dec.feasible:
-                return dec, True
-        return decompose(spec_i, self.task, cfg.solver), False
+        """The decomposition under the schedule's soft caps where one is feasible, else under the hard caps alone
+        (`vcrl.icrl.schedule.scheduled_decomposition`); (decomposition, soft)."""
+        return scheduled_decomposition(spec_i, state, self.config, self.task)
 
     # -- verdicts ---------------------------------------------------------------------------
 

@@ -34,14 +34,19 @@ hard caps (sigma* or N_max) rule out 1 - delta on every route.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from vcrl.hlm import build_hlm
+from vcrl.hlm import build_hlm, max_reach
 from vcrl.icrl.state import LoopState, SubsystemRecord
 from vcrl.properties import Reach
 from vcrl.spec import Spec
-from vcrl.synthesis.exact import allocate, simple_paths
+from vcrl.synthesis import Decomposition, decompose
+from vcrl.synthesis.exact import allocate, caps_reach, simple_paths
+
+if TYPE_CHECKING:
+    from vcrl.icrl.config import ICRLConfig
 
 SCHEDULES = ("paper", "headroom", "stall", "adaptive", "optimism")
 MAX_ROUTES = 32  # optimism: routes compared per iteration, lightest (largest product of caps) first
@@ -114,3 +119,23 @@ def soft_spec(
         elif schedule in ("headroom", "adaptive") and c.upper_bound is not None:
             caps[c.name] = max(value, min(c.upper_bound, 1.0 - (1.0 + headroom) * (1.0 - c.upper_bound)))
     return spec.with_estimates(converged=converged, upper_bounds=caps)
+
+
+def scheduled_decomposition(
+    spec: Spec, state: LoopState, config: ICRLConfig, task: Reach
+) -> tuple[Decomposition, bool]:
+    """What to train next: the decomposition under the schedule's soft caps where they leave a route, else under
+    the hard caps of `spec` alone (Algorithm 1's, which alone can make a run infeasible); (decomposition, soft).
+
+    The soft caps are first put to the solver's own feasibility test (`caps_reach`), so that a soft problem
+    without a route is dropped without the solver's explanation of it, which only a verdict needs."""
+    if config.schedule != "paper":
+        soft = soft_spec(
+            spec, state, config.schedule, config.headroom, config.stall_trainings, config.stall_epsilon, task
+        )
+        hlm = build_hlm(soft)
+        if caps_reach(max_reach(hlm, hlm.upper).value, task.threshold):
+            dec = decompose(hlm, task, config.solver)
+            if dec.feasible:
+                return dec, True
+    return decompose(spec, task, config.solver), False

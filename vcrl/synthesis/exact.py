@@ -78,6 +78,14 @@ def allocate(lower: np.ndarray, upper: np.ndarray, log_target: float) -> tuple[n
     return p, float((p - lower).sum())
 
 
+def caps_reach(capped: float, required: float) -> bool:
+    """Whether the best reach the caps allow (`capped`) meets `required`: the solver's feasibility test, in log
+    space with allocate()'s relative slack."""
+    if required <= 0:
+        return True
+    return capped > 0 and math.log(capped) >= math.log(required) - PROB_TOL
+
+
 def lagrangian_weights(lam: float, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """g_c(lambda) and log q_c(lambda) with q_c = clip(lambda, l_c, u_c); unusable subsystems (u_c = 0) get inf."""
     q = np.clip(lam, lower, upper)
@@ -234,7 +242,7 @@ class ExactSolver:
         # Feasibility in log space, with the same relative slack as allocate(), so that every
         # route accepted here also gets an allocation (an absolute slack let a goal that no
         # route reaches, or a cap 1e-13 short of a tiny target, through to a crash below).
-        if required > 0 and (capped.value <= 0 or math.log(capped.value) < log_target - PROB_TOL):
+        if not caps_reach(capped.value, required):
             return done("infeasible", reason=explain_infeasible(hlm, upper, required))
         if predicted.value >= required or log_target == -math.inf:
             # delta = 1 asks nothing; still report a route that reaches the goal where one exists
