@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e ".[envs,test,sb3]"
+	$(BIN)/pip install -q -e ".[envs,test,sb3,ray]"
 	touch $(STAMP)
 
 run: $(STAMP)

@@ -26,7 +26,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import cpu_model, git_rev, table
+from common import cpu_model, git_rev, midtraining, table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -36,27 +36,12 @@ SCHEDULES = ("paper", "adaptive", "optimism")
 def _child(n: int, seed: int, repeats: int, queue) -> None:
     import numpy as np
 
-    from vcrl.hlm import build_hlm, max_reach
     from vcrl.hlm.generate import random_spec
     from vcrl.icrl.config import ICRLConfig
     from vcrl.icrl.schedule import scheduled_decomposition
-    from vcrl.icrl.state import LoopState, SubsystemRecord
-    from vcrl.properties import Reach
 
     rng = np.random.default_rng(seed)
-    spec = random_spec(n, seed, p_converged=0.1, estimate_low=0.9)
-    sigma = {c.name: float(rng.uniform(0.95, 1.0)) for c in spec.subsystems if rng.random() < 1 / 3}
-    spec = spec.with_estimates(upper_bounds={k: max(v, spec.subsystem(k).estimate) for k, v in sigma.items()})
-    base = build_hlm(spec)
-    capped = max_reach(base, base.upper).value
-    spec = spec.with_delta(1.0 - 0.9 * capped)
-    task = Reach.from_delta(spec.task.delta)
-    state = LoopState(subsystems={})
-    for c in spec.subsystems:
-        v = c.estimate
-        gain = float(rng.choice([0.0, 0.002, 0.05]))
-        curve = [max(0.0, v - 2 * gain), max(0.0, v - gain), v] if v > 0 else []
-        state.subsystems[c.name] = SubsystemRecord(curve=curve, capped=c.converged)
+    spec, state, task = midtraining(random_spec(n, seed, p_converged=0.1, estimate_low=0.9), rng)
     out = {}
     for schedule in SCHEDULES:
         times, proven, fallback = [], True, False

@@ -109,3 +109,35 @@ def replay_route(env, path: list[str], system: dict, obs, act) -> bool:
         else:
             return False
     return True
+
+
+def midtraining(spec, rng, fresh: bool = False):
+    """A spec part-way through ICRL training, for the per-iteration overhead benchmarks: (spec, LoopState, task).
+
+    With `fresh` (a generated layout's spec, every estimate 0) 60% of the subsystems get an estimate in
+    [0.9, 1) and a sixth of those are converged (capped); a random_spec already has them.  Then sigma* in
+    [0.95, 1] for a third of the subsystems, learning curves of two trainings with random gains (some stalled),
+    and a task that asks for 90% of the best reach the caps allow."""
+    from vcrl.hlm import build_hlm, max_reach
+    from vcrl.icrl.state import LoopState, SubsystemRecord
+    from vcrl.properties import Reach
+
+    if fresh:
+        lower, capped = {}, {}
+        for c in spec.subsystems:
+            trained = rng.random() < 0.6
+            lower[c.name] = float(rng.uniform(0.9, 1.0)) if trained else 0.0
+            capped[c.name] = bool(trained and rng.random() < 1 / 6)
+        spec = spec.with_estimates(lower, capped)
+    sigma = {c.name: float(rng.uniform(0.95, 1.0)) for c in spec.subsystems if rng.random() < 1 / 3}
+    spec = spec.with_estimates(upper_bounds={k: max(v, spec.subsystem(k).estimate) for k, v in sigma.items()})
+    base = build_hlm(spec)
+    best = max_reach(base, base.upper).value
+    spec = spec.with_delta(1.0 - 0.9 * best)
+    state = LoopState(subsystems={})
+    for c in spec.subsystems:
+        v = c.estimate
+        gain = float(rng.choice([0.0, 0.002, 0.05]))
+        curve = [max(0.0, v - 2 * gain), max(0.0, v - gain), v] if v > 0 else []
+        state.subsystems[c.name] = SubsystemRecord(curve=curve, capped=c.converged)
+    return spec, state, Reach.from_delta(spec.task.delta)

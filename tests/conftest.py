@@ -399,3 +399,32 @@ def small_spec_dicts(draw, max_locations=4, max_subsystems=6, estimates=True):
         subs.append({"name": f"k{k}", "entry": entry, "exit": exit_, "horizon": 5, "estimate": est, "converged": conv})
     delta = draw(st.floats(0.0, 1.0, allow_nan=False))
     return {"initial_state": [0, 0], "target": [["goal", 0], ["goal", 1]], "delta": delta, "subsystems": subs}
+
+
+# ---------------------------------------------------------------- Ray
+
+
+@pytest.fixture(scope="session")
+def ray_cluster(tmp_path_factory):
+    """One real Ray instance for the whole test run (Ray has no local mode): 2 CPUs, started from a directory
+    without vcrl's sources, so that its workers import vcrl as installed (a test can then shadow it).  Yields the
+    address (GCS host:port) that `vcrl run --executor ray --address` connects to.  Ray is a test dependency:
+    without it this fails, it does not skip."""
+    import os
+
+    import ray
+
+    here = os.getcwd()
+    os.chdir(tmp_path_factory.mktemp("ray-driver"))
+    try:
+        ray.init(
+            num_cpus=2,
+            include_dashboard=False,
+            log_to_driver=False,
+            configure_logging=False,
+            object_store_memory=200 * 1024**2,
+        )
+    finally:
+        os.chdir(here)
+    yield ray.get_runtime_context().gcs_address
+    ray.shutdown()

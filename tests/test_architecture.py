@@ -19,6 +19,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "vcrl"
 CORE = ("vcrl.spec", "vcrl.hlm", "vcrl.synthesis", "vcrl.verify", "vcrl.mdp", "vcrl.properties")
 SHELLS = (
     "vcrl.envs",
+    "vcrl.executors",
     "vcrl.learn",
     "vcrl.backends",
     "vcrl.icrl",
@@ -31,7 +32,7 @@ SHELLS = (
 FORBIDDEN = {
     **{
         core: SHELLS
-        + ("matplotlib", "rich", "jax", "flax", "optax", "gymnasium", "minigrid", "torch", "stable_baselines3")
+        + ("matplotlib", "rich", "jax", "flax", "optax", "gymnasium", "minigrid", "torch", "stable_baselines3", "ray")
         for core in CORE
     },
     "vcrl.envs": (
@@ -41,6 +42,7 @@ FORBIDDEN = {
         "vcrl.synthesis",
         "vcrl.backends",
         "vcrl.icrl",
+        "vcrl.executors",
         "vcrl.rundir",
         "vcrl.experiment",
         "vcrl.report",
@@ -53,6 +55,7 @@ FORBIDDEN = {
         "vcrl.verify",
         "vcrl.backends",
         "vcrl.icrl",
+        "vcrl.executors",
         "vcrl.rundir",
         "vcrl.experiment",
         "vcrl.report",
@@ -63,6 +66,8 @@ FORBIDDEN = {
     "vcrl.icrl": (
         "vcrl.envs",
         "vcrl.backends",
+        "vcrl.executors",
+        "ray",
         "vcrl.rundir",
         "vcrl.experiment",
         "vcrl.report",
@@ -77,8 +82,29 @@ FORBIDDEN = {
         "matplotlib",
         "rich",
     ),
-    "vcrl.backends": ("vcrl.rundir", "vcrl.experiment", "vcrl.report", "vcrl.cli", "matplotlib", "rich"),
+    "vcrl.backends": (
+        "vcrl.executors",
+        "vcrl.rundir",
+        "vcrl.experiment",
+        "vcrl.report",
+        "vcrl.cli",
+        "matplotlib",
+        "rich",
+    ),
     "vcrl.rundir": ("vcrl.envs", "vcrl.learn", "vcrl.backends", "vcrl.experiment", "vcrl.report", "vcrl.cli"),
+    # the executors run tasks on a backend they are given a recipe for: no environment, learner or shell code
+    "vcrl.executors": (
+        "vcrl.envs",
+        "vcrl.learn",
+        "vcrl.backends",
+        "vcrl.rundir",
+        "vcrl.experiment",
+        "vcrl.report",
+        "vcrl.cli",
+        "jax",
+        "matplotlib",
+        "rich",
+    ),
 }
 
 

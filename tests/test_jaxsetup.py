@@ -26,6 +26,7 @@ def test_defaults_name_a_cache_keyed_by_the_jax_versions(monkeypatch, tmp_path):
         "JAX_COMPILATION_CACHE_MAX_SIZE",
         "JAX_PLATFORMS",
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
+        "XLA_FLAGS",
     ):
         monkeypatch.delenv(k, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
@@ -33,6 +34,7 @@ def test_defaults_name_a_cache_keyed_by_the_jax_versions(monkeypatch, tmp_path):
     where = tmp_path / "vcrl" / f"jax-{metadata.version('jax')}-{metadata.version('jaxlib')}"
     assert out == {
         "JAX_PLATFORMS": "cpu",
+        "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",  # one thread everywhere
         "JAX_COMPILATION_CACHE_DIR": str(where),
         "JAX_COMPILATION_CACHE_MAX_SIZE": str(2 * 1024**3),  # a cap turns on JAX's eviction and its file lock
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.1",
@@ -42,6 +44,7 @@ def test_defaults_name_a_cache_keyed_by_the_jax_versions(monkeypatch, tmp_path):
 
 def test_what_the_user_set_wins_and_off_turns_the_cache_off(monkeypatch, tmp_path):
     monkeypatch.setenv("JAX_PLATFORMS", "cuda")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
     assert jaxsetup.jax_defaults() == {}
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")

@@ -195,24 +195,26 @@ def cmd_run(args) -> int:
             raise UsageError("give either a layout or --resume DIR, not both")
         fixed = [
             f"--{k.replace('_', '-')}"
-            for k in ("seed", "out", "delta", "config", "trainer", "observation", "tile_size")
+            for k in ("seed", "out", "delta", "config", "trainer", "observation", "tile_size", "batch")
             if getattr(args, k) is not None
         ]
         if fixed:  # a resumed run keeps its recorded configuration, or it would not end as the original
             raise UsageError(f"--resume continues the run as recorded in its config.yaml; drop {', '.join(fixed)}")
         with progress(console) as on_event:
-            summary, rundir = experiment.resume(Path(args.resume), on_event)
+            summary, rundir = experiment.resume(Path(args.resume), on_event, **_executor_options(args))
     else:
         if args.layout is None:
             raise UsageError("a layout is needed (e.g. 'labyrinth'), or --resume DIR")
         user = experiment.with_env(experiment.load_config(args.config), args.observation, args.tile_size)
+        if args.batch is not None:
+            user["loop"] = dict(user.get("loop") or {}) | {"batch": args.batch}
         config = experiment.resolve(args.layout, user, args.seed, args.delta, args.trainer)
         out = Path(args.out) if args.out else experiment.default_out(config)
         from vcrl.rundir import RunDir
 
         RunDir.check_new(out)  # before the first progress line: bad input gets exactly one line on stderr
         with progress(console) as on_event:
-            summary, rundir = experiment.run(config, out, on_event)
+            summary, rundir = experiment.run(config, out, on_event, **_executor_options(args))
     if not args.no_report:
         from vcrl.report import write_report
 
@@ -222,6 +224,15 @@ def cmd_run(args) -> int:
     else:
         _print_summary(_console(), summary, rundir)
     return 0
+
+
+def _executor_options(args) -> dict:
+    """--executor, --workers and --address, for experiment.run and resume."""
+    if args.address is not None and args.executor != "ray":
+        raise UsageError("--address names a Ray cluster: it needs --executor ray")
+    if args.workers is not None and args.executor == "local":
+        raise UsageError("--workers sizes a process pool or Ray: it needs --executor process or ray")
+    return {"executor": args.executor, "workers": args.workers, "address": args.address}
 
 
 def _check_prism_flags(args) -> None:
@@ -336,6 +347,25 @@ def cmd_export_mdp(args) -> int:
         write_atomic(args.prism, export_prism(args.layout))
     if args.json or not args.prism:
         print_json(data, indent=None)
+    return 0
+
+
+def cmd_env_grid(args) -> int:
+    """Write an R x R grid labyrinth (vcrl.envs.grid): OUT/grid-R.yaml and its room files; prints the file."""
+    from vcrl.envs.grid import room_dicts, subsystem_count, write_grid
+
+    out = Path(args.out)
+    for path in (out / f"grid-{args.size}.yaml", out / f"grid-{args.size}-rooms"):
+        if path.exists():
+            raise UsageError(f"{path} already exists: choose another --out (nothing was written)")
+    try:
+        room_dicts(args.size, args.seed, args.walls, args.lava)  # every check before anything is written
+        path = write_grid(out, args.size, args.seed, args.walls, args.lava)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(f"cannot write {out}: {exc.strerror or exc}") from None
+    print(f"{path} ({subsystem_count(args.size):,} subsystems)")
     return 0
 
 
@@ -546,6 +576,31 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="pixels per cell of the egocentric view (implies --observation pixels)",
     )
+    run.add_argument(
+        "--batch",
+        type=_integer(1),
+        metavar="K",
+        help="train the K subsystems with the largest gaps together in each iteration (loop.batch; default 1, "
+        "Algorithm 1's one per iteration); an executor runs them in parallel",
+    )
+    run.add_argument(
+        "--executor",
+        choices=["local", "process", "ray"],
+        default="local",
+        help="where trainings and estimates run: local (default, in this process), process (a spawned process "
+        "pool on this machine) or ray (Ray tasks; extra vcrl[ray]); the same seed gives the same run on each",
+    )
+    run.add_argument(
+        "--workers",
+        type=_integer(1),
+        metavar="N",
+        help="process and ray: tasks run at once (default: this machine's cores, or the Ray cluster's CPUs)",
+    )
+    run.add_argument(
+        "--address",
+        metavar="ADDR",
+        help="ray: the cluster to run on, HOST:PORT, ray://HOST:PORT or auto (default: start Ray on this machine)",
+    )
     run.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last complete iteration")
     run.add_argument("--json", action="store_true", help="print summary.json on stdout")
     run.add_argument("--no-report", action="store_true", help="do not write report.html")
@@ -592,6 +647,15 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("layout", help="labyrinth, or a layout file")
     show.add_argument("--png", metavar="FILE", help="also write the map as a PNG picture")
     show.set_defaults(func=cmd_env_show)
+    grid = env_sub.add_parser(
+        "grid", help="generate an R x R grid labyrinth of rooms with doors, walls and lava (about 12 R^2 subsystems)"
+    )
+    grid.add_argument("size", type=_integer(2), help="R, the rooms per side")
+    grid.add_argument("--seed", type=_integer(0), default=0, metavar="N", help="seed of the rooms' walls and lava")
+    grid.add_argument("--walls", type=_probability, default=0.15, metavar="P", help="wall per inner cell (0.15)")
+    grid.add_argument("--lava", type=_probability, default=0.1, metavar="P", help="lava per inner cell (0.1)")
+    grid.add_argument("--out", metavar="DIR", default=".", help="where grid-R.yaml and grid-R-rooms/ go (default .)")
+    grid.set_defaults(func=cmd_env_grid)
 
     tr = sub.add_parser(
         "transfer", help="solve rooms labyrinths in order, reusing trained subsystems where their rooms' dynamics agree"
@@ -632,12 +696,13 @@ def _error_types() -> tuple[type[BaseException], ...]:
 
     errors: tuple[type[BaseException], ...] = (UsageError, SpecError)
     try:
+        from vcrl.executors import ExecutorError
         from vcrl.experiment import ConfigError
         from vcrl.learn.io import PolicyFileError
         from vcrl.rundir import RunDirError
         from vcrl.transfer import LibraryError, TransferError
 
-        errors += (ConfigError, RunDirError, PolicyFileError, LibraryError, TransferError)
+        errors += (ConfigError, RunDirError, PolicyFileError, LibraryError, TransferError, ExecutorError)
     except ImportError:  # the learning extras are missing: plan still works
         pass
     return errors

@@ -19,6 +19,7 @@ import yaml
 from vcrl import __version__, yamlio
 from vcrl.fields import check_keys, from_mapping
 from vcrl.icrl import ICRL, Capability, ICRLConfig, LoopState, summary
+from vcrl.icrl.executor import Executor
 from vcrl.rundir import RunDir, RunDirError, stamp
 
 
@@ -348,6 +349,24 @@ def build(config: dict):
     return backend, ICRLConfig(**config["loop"])
 
 
+def build_backend(config: dict):
+    """The backend alone, from a resolved configuration: the recipe process and Ray workers build theirs with."""
+    return build(config)[0]
+
+
+def executor_for(
+    backend, config: dict, executor: str | Executor = "local", workers: int | None = None, address: str | None = None
+) -> Executor:
+    """The executor that runs a run's trainings and estimates: `executor` itself when it is one, else the one it
+    names (`vcrl.executors`), whose workers build the backend from `config` with `build_backend`.  Raises
+    ExecutorError (one line) before any training when it cannot run."""
+    if not isinstance(executor, str):
+        return executor
+    from vcrl.executors import make_executor
+
+    return make_executor(executor, backend, build_backend, config, workers=workers, address=address)
+
+
 def rebuild(rundir: RunDir):
     """`build` for a recorded run: a config.yaml that no longer builds (a layout, PPO or loop setting that
     vcrl refuses) gives one line naming it."""
@@ -381,33 +400,46 @@ def default_out(config: dict) -> Path:
     return Path("runs") / f"{config.get('preset') or config['layout']['name']}-seed{config['loop']['seed']}-{stamp}"
 
 
-def run(config: dict, out: Path, on_event=None) -> tuple[dict, RunDir]:
-    """Start a new run in `out`."""
-    rundir = RunDir.create(out, config)
-    if on_event is not None:
-        on_event({"event": "start", "out": str(out), "config": config})
+def run(
+    config: dict, out: Path, on_event=None, executor: str | Executor = "local", **executor_options
+) -> tuple[dict, RunDir]:
+    """Start a new run in `out`, its trainings and estimates on `executor` (`executor_for`; the workers are checked
+    before the run directory is made)."""
     backend, icrl_cfg = build(config)
-    loop = ICRL(backend, icrl_cfg, rundir, on_event)
-    state = loop.run()
-    return finish(loop, state, rundir), rundir
+    runner = executor_for(backend, config, executor, **executor_options)
+    try:
+        rundir = RunDir.create(out, config)
+        if on_event is not None:
+            on_event({"event": "start", "out": str(out), "config": config})
+        loop = ICRL(backend, icrl_cfg, rundir, on_event, runner)
+        state = loop.run()
+        return finish(loop, state, rundir), rundir
+    finally:
+        runner.close()
 
 
-def resume(out: Path, on_event=None) -> tuple[dict, RunDir]:
-    """Continue the run in `out` from its last complete iteration."""
-    loop, state, rundir = resumed(out, on_event)
-    state = loop.run(state)
-    return finish(loop, state, rundir), rundir
+def resume(out: Path, on_event=None, executor: str | Executor = "local", **executor_options) -> tuple[dict, RunDir]:
+    """Continue the run in `out` from its last complete iteration (on any executor: the result is the same)."""
+    loop, state, rundir = resumed(out, on_event, executor, **executor_options)
+    try:
+        state = loop.run(state)
+        return finish(loop, state, rundir), rundir
+    finally:
+        loop.executor.close()
 
 
-def resumed(out: Path, on_event=None) -> tuple[ICRL, LoopState | None, RunDir]:
+def resumed(
+    out: Path, on_event=None, executor: str | Executor = "local", **executor_options
+) -> tuple[ICRL, LoopState | None, RunDir]:
     """The loop of the run in `out`, its checkpoint and its policies loaded, ready to `run` on."""
     rundir = RunDir.open(out)
     backend, icrl_cfg = rebuild(rundir)
     loop = ICRL(backend, icrl_cfg, rundir, on_event)
     state = loop_state(rundir)
-    rundir.trim_train_log(state.iteration if state is not None else 0, backend.spec.names)
     if state is not None:
-        loop.policies = rundir.load_policies(state, backend)
+        loop.policies = rundir.load_policies(state, backend)  # every check of the directory before workers start
+    loop.executor = executor_for(backend, rundir.config(), executor, **executor_options)
+    rundir.trim_train_log(state.iteration if state is not None else 0, backend.spec.names)
     return loop, state, rundir
 
 

@@ -4,6 +4,14 @@ Every module that imports JAX applies `jax_defaults()` to the environment
 first.  They are defaults only, so what a user sets wins:
 
 - `JAX_PLATFORMS=cpu` (vcrl runs on the CPU; set it to use an accelerator).
+- `XLA_FLAGS` with XLA's CPU thread limit (`XLA_THREADS`: one intra-op
+  thread, no multithreaded Eigen), in every vcrl process, the driver and
+  the workers of `--executor process` and `ray` alike: the thread count may
+  change how XLA splits a reduction, hence its floating-point result, and
+  one setting everywhere makes a task compute the same numbers wherever it
+  runs.  On vcrl's PPO networks the limit changed neither the trained
+  parameters (bit for bit) nor the speed on a 2-core machine
+  (benchmarks/results/executors.md); parallelism comes from the executors.
 - JAX's persistent compilation cache in the user's cache directory,
   `$XDG_CACHE_HOME/vcrl/jax-<jax>-<jaxlib>` (default `~/.cache/...`), so that
   a second run of the same shapes loads the compiled PPO update, rollouts
@@ -27,6 +35,7 @@ from importlib import metadata
 from pathlib import Path
 
 CACHE_MAX_BYTES = 2 * 1024**3
+XLA_THREADS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 MIN_COMPILE_SECS = 0.1
 OFF = ("0", "off", "false", "no", "none")
 
@@ -52,7 +61,7 @@ def jax_defaults() -> dict[str, str]:
     """vcrl's JAX settings as environment variables, those the user has set left out: apply them with
     `os.environ.update(jax_defaults())` before `import jax`.  Once applied, later calls find them set and
     return {} without looking at the disk."""
-    out = {"JAX_PLATFORMS": "cpu"}
+    out = {"JAX_PLATFORMS": "cpu", "XLA_FLAGS": XLA_THREADS}
     if "JAX_COMPILATION_CACHE_DIR" not in os.environ and importlib.util.find_spec("filelock"):
         where = cache_dir()  # None: turned off; without filelock (JAX's eviction lock) there is no shared cache
         if where is not None and _writable(where):

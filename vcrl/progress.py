@@ -47,11 +47,13 @@ def event_line(ev: dict) -> str | None:
     if kind == "iteration":
         r = ev["record"]
         sps = r.get("train_steps_per_s") or 0.0
-        sub = r["subsystems"][r["trained"]]
-        value = sub["exact"] if sub["exact"] is not None else sub["lower_bound"]
+        what = []
+        for name in r.get("batch") or [r["trained"]]:
+            sub = r["subsystems"][name]
+            value = sub["exact"] if sub["exact"] is not None else sub["lower_bound"]
+            what.append(f"{name:<5} {'exact' if sub['exact'] is not None else 'value'} {value:.4f}")
         return (
-            f"iteration {r['iteration']:>3}  {r['trained']:<5} {'exact' if sub['exact'] is not None else 'value'} "
-            f"{value:.4f}  steps {r['total_steps']:>9,}  {sps:>8,.0f} steps/s"
+            f"iteration {r['iteration']:>3}  {', '.join(what)}  steps {r['total_steps']:>9,}  {sps:>8,.0f} steps/s"
             f"  route {_route(r['route'], r['planned_success'])}"
             f"  guaranteed {r['guaranteed_success']:.4f}  planned {r['planned_success']:.4f}"
             f"  predicted {r['predicted_success']:.4f}"
@@ -113,6 +115,7 @@ class LiveDisplay:
         self.budget = 0
         self.sps = 0.0  # the last training's steps/s: the rate behind both ETAs
         self.current: TaskID | None = None
+        self.training: str | None = None  # the subsystem the current bar trains
         self.n_max = 0
         self.plan: dict = {}
         self.values: dict[str, float] = {}  # each subsystem's planning value (exact, or working)
@@ -148,6 +151,7 @@ class LiveDisplay:
             self.iteration = ev["iteration"]
             if self.current is not None:
                 self.bars.remove_task(self.current)
+            self.training = ev["subsystem"]
             self.current = self.bars.add_task(
                 f"training {ev['subsystem']} (requirement {ev['requirement']:.4f})",
                 total=self.n_max or None,
@@ -158,7 +162,7 @@ class LiveDisplay:
             line = None  # the panel shows it; the iteration line follows
         elif kind == "iteration":
             r = ev["record"]
-            name = r["trained"]
+            name = self.training  # the subsystem of the panel's bar: the batch's last
             self.sps = r.get("train_steps_per_s") or 0.0
             self.bars.update(
                 self.total,
@@ -166,7 +170,7 @@ class LiveDisplay:
                 rate=f"{self.sps:,.0f} steps/s",
                 eta=_eta("budget spent in at most", self.budget - r["total_steps"], self.sps),
             )
-            if self.current is not None:
+            if self.current is not None and name is not None:
                 self.bars.update(self.current, completed=r["subsystems"][name]["steps"])
             self.values = {n: float(s["lower_bound"]) for n, s in r["subsystems"].items()}
             self.steps = {n: int(s["steps"]) for n, s in r["subsystems"].items()}

@@ -323,7 +323,7 @@ _ITERATION = _Fields(
         "planned_success": _PROB,
         "certifications": _List(_ATTEMPT),
     },
-    {"guaranteed_route": _ROUTE, "caps": _one_of("soft", "hard")},
+    {"guaranteed_route": _ROUTE, "caps": _one_of("soft", "hard"), "batch": _Mapping(_COUNT)},
 )
 _STATE = _Fields(
     {
@@ -434,6 +434,7 @@ _CONFIG = _Fields(
                 "stall_trainings": _POSITIVE,
                 "stall_epsilon": _CONFIDENCE,
                 "rollout_checks": _one_of("every", "changes"),
+                "batch": _POSITIVE,
             },
         ),
     },
@@ -526,8 +527,12 @@ def _check_history(records: list[dict], names: list[str], start: Mapping[str, in
         total += r["steps_trained"]
         if r["total_steps"] != total:
             raise _Invalid(f"{at}: total_steps {r['total_steps']} is not the sum of steps_trained ({total})")
-        if trained is not None:
-            steps[trained] += r["steps_trained"]
+        batch = r.get("batch", {trained: r["steps_trained"]} if trained is not None else {})
+        if list(batch)[:1] != ([trained] if trained is not None else []) or sum(batch.values()) != r["steps_trained"]:
+            raise _Invalid(f"{at}: the batch {batch} does not start with {trained!r} and sum to {r['steps_trained']}")
+        _check_names(f"{at}: the batch", list(batch), names, exact=False)
+        for n, k in batch.items():
+            steps[n] += k
         for n in names:
             if r["subsystems"][n]["steps"] != steps[n]:
                 raise _Invalid(

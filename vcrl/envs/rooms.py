@@ -323,8 +323,11 @@ def _subsystems(
     return subs
 
 
-def labyrinth_from_dict(data: Any, source: str = "", base: str | Path = ".") -> Layout:
-    """Build the full layout of a rooms labyrinth (room files are read from `rooms`, relative to `base`)."""
+def labyrinth_from_dict(
+    data: Any, source: str = "", base: str | Path = ".", rooms_given: Mapping[str, Room] | None = None
+) -> Layout:
+    """Build the full layout of a rooms labyrinth (room files are read from `rooms`, relative to `base`, or taken
+    from `rooms_given`, room name -> Room, when a generator made them: `vcrl.envs.grid`)."""
     where = f"{source}: " if source else ""
     if not isinstance(data, Mapping):
         raise LayoutError(f"{where}a labyrinth must be a mapping with place, connect, start and goal")
@@ -356,7 +359,12 @@ def labyrinth_from_dict(data: Any, source: str = "", base: str | Path = ".") -> 
             raise LayoutError(f"{where}place #{k} ({rname}): at must be non-negative, got {list(cell)}")
         if cell in taken:
             raise LayoutError(f"{where}rooms {taken[cell]} and {rname} overlap: both are placed at {list(cell)}")
-        room = load_room(room_dir / f"{rname}.yaml")
+        if rooms_given is None:
+            room = load_room(room_dir / f"{rname}.yaml")
+        elif rname in rooms_given:
+            room = rooms_given[rname]
+        else:
+            raise LayoutError(f"{where}place #{k}: no room named {rname!r} was given")
         if room.name != rname:
             raise LayoutError(f"{where}{room.source} names its room {room.name!r}, not {rname!r}")
         rooms[rname], at[rname], taken[cell] = room, cell, rname

@@ -45,9 +45,12 @@ class ICRLConfig:
     # point estimate is its exact mean over entry states, and the composite check runs on the first iteration,
     # when the route changes, at a cap and on the last iteration (vcrl.icrl.loop.ICRL._evaluate)
     rollout_checks: str = "changes"
+    # subsystems trained (and re-estimated) together in each iteration, the largest gaps first: 1 is Algorithm 1's
+    # one per iteration; more lets an executor run them in parallel (vcrl.icrl.executor)
+    batch: int = 1
 
     def __post_init__(self):
-        for name in ("n_train", "n_max", "rollouts", "estimate_rollouts"):
+        for name in ("n_train", "n_max", "rollouts", "estimate_rollouts", "batch"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")

@@ -6,7 +6,8 @@ Each iteration:
    bounds p_c <= that value for capped subsystems and, where the backend
    declares capability bounds, p_c <= inf_s sigma*_c(s) from the start;
 2. train the uncapped subsystem with the largest gap p_c - value for
-   N_train steps; cap it (UBConst) once it has used N_max steps;
+   N_train steps (with `loop.batch` k > 1, the k largest gaps together, on
+   the executor's workers); cap it (UBConst) once it has used N_max steps;
 3. re-estimate it;
 4. replan the meta-policy and evaluate the composite system (exactly where
    the backend is exact, and by rollouts).
@@ -58,7 +59,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict
 from typing import Any, Protocol
 
@@ -68,6 +69,7 @@ from vcrl.hlm import HLM, build_hlm, max_reach
 from vcrl.hlm.planning import Plan
 from vcrl.icrl.backend import Backend, Capability, bounded_backend, exact_backend
 from vcrl.icrl.config import ICRLConfig
+from vcrl.icrl.executor import EstimateTask, Executor, LocalExecutor, TrainTask
 from vcrl.icrl.schedule import scheduled_decomposition
 from vcrl.icrl.state import LoopState, SubsystemRecord
 from vcrl.properties import Reach
@@ -147,8 +149,27 @@ def certificate_value(spec: Spec, attempt: Mapping[str, Any]) -> float:
     return hlm_certificate_value(spec, attempt)
 
 
+def choose_batch(
+    first: str, gaps: Mapping[str, float], pending: Sequence[str], k: int, names: Sequence[str]
+) -> list[str]:
+    """The subsystems trained together in an iteration (loop.batch = k): `first` (the sequential loop's choice),
+    then up to k - 1 more, pending ones (short in the last certification attempt) before those with the largest
+    gaps p_c - value (ties: layout order); never one whose requirement is met, nor one twice."""
+    by_gap = sorted((n for n in gaps if gaps[n] > 1e-12), key=lambda n: (-gaps[n], names.index(n)))
+    batch = [first]
+    for n in [*pending, *by_gap]:
+        if len(batch) >= k:
+            break
+        if n not in batch:
+            batch.append(n)
+    return batch
+
+
 class ICRL:
     """Algorithm 1 over a backend; `run` continues from `state` (a fresh LoopState, or a resumed one).
+
+    The trainings and rollout estimates run on `executor` (default: in this
+    process, `LocalExecutor`); where they run does not change the result.
 
     `on_event` receives one dict per event, its kind in `event`: `train`
     (iteration, subsystem, steps, requirement) before a training, `iteration`
@@ -162,8 +183,10 @@ class ICRL:
         config: ICRLConfig,
         recorder: Recorder | None = None,
         on_event: Callable[[dict], None] | None = None,
+        executor: Executor | None = None,
     ):
         self.backend = backend
+        self.executor: Executor = executor if executor is not None else LocalExecutor(backend)
         self.config = config
         self.recorder = recorder
         self.on_event = on_event or (lambda event: None)
@@ -193,27 +216,43 @@ class ICRL:
 
     # -- one estimate ----------------------------------------------------------------------
 
-    def _estimate(self, name: str, state: LoopState, iteration: int) -> None:
-        """Re-estimate subsystem `name`: exact sigma where the backend is exact, and rollouts."""
-        cfg, be, rec = self.config, self.backend, state.subsystems[name]
-        k = self.spec.names.index(name)
-        policy = self.policies.get(name)
-        if self.exact is not None:
-            exact = subsystem_success(self.exact.mdp, self.spec.subsystem(name), self.exact.table(name, policy))
-            rec.exact, rec.exact_mean = exact.infimum, exact.mean
-        if self.statistical or cfg.rollout_checks == "every":
+    def _estimate(self, names: Sequence[str], state: LoopState, iteration: int) -> None:
+        """Re-estimate the subsystems `names` (a batch): exact sigma where the backend is exact, and rollouts
+        (run by the executor, one task per subsystem)."""
+        cfg, ests = self.config, {}
+        rollouts = self.statistical or cfg.rollout_checks == "every"
+        if rollouts:
             conf = subsystem_confidence(cfg.confidence, len(self.spec.subsystems))
-            est = be.estimate(name, policy, cfg.estimate_rollouts, conf, derive_seed(cfg.seed, iteration, k, 1))
-            state.estimation_steps += est.steps
-            rec.estimate = est.mean
-        else:  # exact, rollout_checks "changes": the point estimate's own expectation, without its noise
-            assert rec.exact_mean is not None
-            rec.estimate = rec.exact_mean
-        if self.statistical:
-            rec.lower_bound = max(0.0, est.worst_mean - cfg.certify_margin)  # a working value, not a bound
-        else:
-            assert rec.exact is not None
-            rec.lower_bound = rec.exact
+            tasks = [
+                EstimateTask(
+                    n,
+                    self.policies.get(n),
+                    cfg.estimate_rollouts,
+                    conf,
+                    derive_seed(cfg.seed, iteration, self.spec.names.index(n), 1),
+                )
+                for n in names
+            ]
+            ests = dict(zip(names, self.executor.estimate(tasks), strict=True))
+        for name in names:
+            rec = state.subsystems[name]
+            if self.exact is not None:
+                exact = subsystem_success(
+                    self.exact.mdp, self.spec.subsystem(name), self.exact.table(name, self.policies.get(name))
+                )
+                rec.exact, rec.exact_mean = exact.infimum, exact.mean
+            if rollouts:
+                est = ests[name]
+                state.estimation_steps += est.steps
+                rec.estimate = est.mean
+            else:  # exact, rollout_checks "changes": the point estimate's own expectation, without its noise
+                assert rec.exact_mean is not None
+                rec.estimate = rec.exact_mean
+            if self.statistical:
+                rec.lower_bound = max(0.0, ests[name].worst_mean - cfg.certify_margin)  # a working value, not a bound
+            else:
+                assert rec.exact is not None
+                rec.lower_bound = rec.exact
 
     # -- certification (rollouts mode) ------------------------------------------------------
 
@@ -242,18 +281,27 @@ class ICRL:
         power = CERTIFY_POWER ** (1.0 / max(1, n_states))  # every entry state of every fresh subsystem must pass
         subs: dict[str, dict] = {}
         steps = 0
+        per_state = {n: rollouts_to_certify(requirements[n], cfg.certify_margin, share, power) for n in fresh}
+        tasks = [
+            EstimateTask(
+                n,
+                self.policies.get(n),
+                per_state[n] * len(self.spec.subsystem(n).entry),
+                1.0 - share,
+                derive_seed(cfg.seed, j, self.spec.names.index(n), _CERTIFY),
+            )
+            for n in fresh
+        ]
+        fresh_estimates = dict(zip(fresh, self.executor.estimate(tasks), strict=True))
         for name in route:
-            c = self.spec.subsystem(name)
             lib = inherited.get(name)
             if lib is not None:  # the library's final certification of this very policy: no rollouts drawn here
                 entry = dict(lib["certificate"]) | {"steps": 0, "inherited": lib["key"], "alpha": lib["alpha"]}
             else:
-                per_state = rollouts_to_certify(requirements[name], cfg.certify_margin, share, power)
-                seed = derive_seed(cfg.seed, j, self.spec.names.index(name), _CERTIFY)
-                est = be.estimate(name, self.policies.get(name), per_state * len(c.entry), 1.0 - share, seed)
+                est = fresh_estimates[name]
                 steps += est.steps
                 cert = SubsystemCertificate(est.successes, est.trials, 1.0 - share, requirements[name])
-                entry = cert.to_dict() | {"rollouts_per_state": per_state, "steps": est.steps}
+                entry = cert.to_dict() | {"rollouts_per_state": per_state[name], "steps": est.steps}
             rec = state.subsystems[name]
             if self.exact is not None:  # a free self-check: the bound against the exact value
                 # route subsystems have been trained or inherited (working values > 0), hence estimated exactly
@@ -391,7 +439,7 @@ class ICRL:
                     break
                 if not state.history:  # every route subsystem inherited (task transfer): record the plan first
                     t0 = time.perf_counter()
-                    record = self._evaluate(state, dec, None, 0, 0.0)
+                    record = self._evaluate(state, dec, {}, 0.0)
                     record["iteration"] = 0
                     record["wall_time_s"] = time.perf_counter() - t0
                     state.history.append(record)
@@ -424,37 +472,48 @@ class ICRL:
                 )
                 break
             assert name is not None
-            rec = state.subsystems[name]
-            n_steps = min(cfg.n_train, budget - state.total_steps)
             iteration = state.iteration + 1
-            self._emit("train", iteration=iteration, subsystem=name, steps=n_steps, requirement=dec.requirements[name])
-            rows: list[dict] = []
-
-            def log_update(metrics: dict, iteration=iteration, name=name, rows=rows) -> None:
-                rows.append({"iteration": iteration, "subsystem": name, "update": len(rows) + 1, **metrics})
-
-            t0 = time.perf_counter()
-            k = self.spec.names.index(name)
-            if not rec.curve:
-                rec.curve.append(rec.lower_bound)
-            policy = be.train(name, self.policies.get(name), n_steps, derive_seed(cfg.seed, k, 0), log_update)
-            train_time = time.perf_counter() - t0
-            trained = be.steps(policy) - rec.steps
-            self.policies[name] = policy
-            rec.steps += trained
-            state.total_steps += trained
-            if name in state.pending:
-                state.pending.remove(name)
-            self._estimate(name, state, iteration)
-            rec.curve.append(rec.lower_bound)
-            if rec.steps >= cfg.n_max:
-                rec.capped = True
-                self._emit(
-                    "capped", subsystem=name, steps=rec.steps, value=rec.lower_bound, requirement=dec.requirements[name]
+            tasks, left = [], budget - state.total_steps
+            for n in choose_batch(name, gaps, pending, cfg.batch, self.spec.names):
+                n_steps = min(cfg.n_train, left)
+                if n_steps <= 0:
+                    break
+                left -= n_steps
+                tasks.append(
+                    TrainTask(n, self.policies.get(n), n_steps, derive_seed(cfg.seed, self.spec.names.index(n), 0))
                 )
+                self._emit("train", iteration=iteration, subsystem=n, steps=n_steps, requirement=dec.requirements[n])
+                if not state.subsystems[n].curve:
+                    state.subsystems[n].curve.append(state.subsystems[n].lower_bound)
+            t0 = time.perf_counter()
+            results = self.executor.train(tasks)
+            train_time = time.perf_counter() - t0
+            rows: list[dict] = []
+            trained: dict[str, int] = {}  # the batch, in training order: subsystem -> steps trained now
+            for task, result in zip(tasks, results, strict=True):
+                rec = state.subsystems[task.name]
+                trained[task.name] = be.steps(result.state) - rec.steps
+                self.policies[task.name] = result.state
+                rec.steps += trained[task.name]
+                state.total_steps += trained[task.name]
+                if task.name in state.pending:
+                    state.pending.remove(task.name)
+                rows += [
+                    {"iteration": iteration, "subsystem": task.name, "update": u + 1, **m}
+                    for u, m in enumerate(result.updates)
+                ]
+            self._estimate(list(trained), state, iteration)
+            for n in trained:
+                rec = state.subsystems[n]
+                rec.curve.append(rec.lower_bound)
+                if rec.steps >= cfg.n_max:
+                    rec.capped = True
+                    self._emit(
+                        "capped", subsystem=n, steps=rec.steps, value=rec.lower_bound, requirement=dec.requirements[n]
+                    )
             if state.history and state.history[-1]["planned_route"] != list(dec.path):
                 self._emit("replan", before=state.history[-1]["planned_route"], after=list(dec.path))
-            record = self._evaluate(state, dec, name, trained, train_time)
+            record = self._evaluate(state, dec, trained, train_time)
             record["caps"] = "soft" if soft else "hard"  # which decomposition chose what to train
             state.iteration += 1
             record["wall_time_s"] = time.perf_counter() - it_start
@@ -463,13 +522,13 @@ class ICRL:
             if not self.statistical and record["guaranteed_success"] >= 1.0 - self.delta:
                 state.status, state.reason = "satisfied", "the guaranteed success reaches 1 - delta"
             if self.recorder is not None:
-                self.recorder.checkpoint(state, {name: policy}, be, rows)
+                self.recorder.checkpoint(state, {n: self.policies[n] for n in trained}, be, rows)
             self._emit("iteration", record=record)
             if state.status is not None:
                 break
         if not state.history:  # ended before any training (e.g. infeasible from the start): record the plan
             t0 = time.perf_counter()
-            record = self._evaluate(state, dec, None, 0, 0.0)
+            record = self._evaluate(state, dec, {}, 0.0)
             record["iteration"] = 0
             record["wall_time_s"] = time.perf_counter() - t0
             state.history.append(record)
@@ -479,9 +538,7 @@ class ICRL:
         self._emit("end", status=state.status, reason=state.reason, iteration=state.iteration)
         return state
 
-    def _evaluate(
-        self, state: LoopState, dec: Decomposition, trained: str | None, n_steps: int, train_time: float
-    ) -> dict:
+    def _evaluate(self, state: LoopState, dec: Decomposition, trained: Mapping[str, int], train_time: float) -> dict:
         """Replan on the planning values and evaluate the composition (the curves of Figure 4).
 
         The composite rollouts (the empirical check) run in every iteration, except with the exact estimator
@@ -504,7 +561,7 @@ class ICRL:
             or state.history[-1]["route"] != list(plan.path)
             or plan.value >= 1.0 - self.delta
             or state.total_steps >= cfg.total_budget
-            or (trained is not None and state.subsystems[trained].capped)  # capped now: the plan may end here
+            or any(state.subsystems[n].capped for n in trained)  # capped now: the plan may end here
         )
         empirical = None
         if check:
@@ -520,9 +577,10 @@ class ICRL:
                 "upper": float(clopper_pearson_upper(k, n, 1 - (1 - conf) / 2)),
                 "rollouts": n,
             }
-        return {
+        n_steps = sum(trained.values())
+        record: dict[str, Any] = {
             "iteration": state.iteration + 1,
-            "trained": trained,
+            "trained": next(iter(trained), None),  # the batch's first: the largest gap
             "steps_trained": n_steps,
             "train_steps_per_s": n_steps / train_time if train_time > 0 else None,
             "total_steps": state.total_steps,
@@ -547,3 +605,6 @@ class ICRL:
             "exact_success": exact,
             "certifications": [],
         }
+        if cfg.batch > 1:  # every subsystem of the batch with its steps (loop.batch 1: `trained` says it all)
+            record["batch"] = dict(trained)
+        return record

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 
 @dataclass
@@ -69,3 +71,11 @@ class LoopState:
         d = dict(d)
         d["subsystems"] = {k: SubsystemRecord(**v) for k, v in d["subsystems"].items()}
         return cls(**d)
+
+
+def trained_in(record: Mapping[str, Any]) -> dict[str, int]:
+    """The subsystems an iteration record trained, in training order, with the steps each was trained for: its
+    `batch` (loop.batch > 1), else its one `trained` subsystem ({} for a plan-only record)."""
+    if "batch" in record:
+        return {str(n): int(k) for n, k in record["batch"].items()}
+    return {record["trained"]: int(record["steps_trained"])} if record.get("trained") is not None else {}

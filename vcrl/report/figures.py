@@ -20,6 +20,7 @@ from typing import Any
 
 from vcrl import yamlio
 from vcrl.envs.layout import Layout, layout_from_dict
+from vcrl.icrl.state import trained_in
 from vcrl.report.colours import subsystem_colours
 from vcrl.report.maps import cell_handles, cells, draw_cells
 from vcrl.report.mpl import pyplot, save
@@ -254,7 +255,7 @@ def success_figure(
         vals = [h["subsystems"][name]["lower_bound"] for h in history]
         if history[-1]["subsystems"][name]["steps"] == 0 and max(vals) <= 0:
             continue  # never trained: a flat 0, drawn by nobody
-        trained = [k + pre for k, h in enumerate(history) if h["trained"] == name]
+        trained = [k + pre for k, h in enumerate(history) if name in trained_in(h)]
         bx.plot(xs, series(vals), color=colour, marker="o", markevery=trained, lw=1.6, label=name, **step)
         bx.lines[-1].set_gid(f"success-{name}")
         if name in capped:
@@ -316,19 +317,19 @@ def schedule_figure(
     colours = subsystem_colours(names)
     fig, ax = plt.subplots(figsize=(9, 0.8 + 0.28 * max(len(names), 3)))
     for h in history:
-        if h["trained"] is None:
-            continue
-        y = names.index(h["trained"])
-        ax.barh(
-            y,
-            h["steps_trained"],
-            left=h["total_steps"] - h["steps_trained"],
-            height=0.7,
-            color=colours[h["trained"]],
-            edgecolor="white",
-            linewidth=0.6,
-            gid=f"schedule-{h['trained']}-{h['iteration']}",
-        )
+        left = h["total_steps"] - h["steps_trained"]
+        for name, steps in trained_in(h).items():  # a batch's trainings side by side on the step axis
+            ax.barh(
+                names.index(name),
+                steps,
+                left=left,
+                height=0.7,
+                color=colours[name],
+                edgecolor="white",
+                linewidth=0.6,
+                gid=f"schedule-{name}-{h['iteration']}",
+            )
+            left += steps
     evs = events(history)
     handles = []
     for e in evs:

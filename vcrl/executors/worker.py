@@ -1,0 +1,82 @@
+"""What runs inside a worker process (process pool or Ray): its backend, built once, and the tasks.
+
+A worker gets a picklable recipe for the backend, `(factory, config)`: a
+top-level function and the run's resolved configuration (for vcrl's own
+runs, `vcrl.experiment.build_backend` and config.yaml as a dict), so it
+builds exactly the backend the driver has, and nothing but the recipe and
+the tasks crosses the wire.  The backend is kept for the life of the
+process (building one compiles its JAX functions), keyed by the recipe.
+
+Before JAX is imported here, the worker takes vcrl's JAX settings
+(`vcrl.jaxsetup`), the XLA thread limit among them, which every vcrl
+process shares, the driver included, so that a task computes the same
+numbers wherever it runs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import resource
+import socket
+import sys
+from collections.abc import Callable
+from typing import Any
+
+from vcrl.icrl.backend import Backend
+from vcrl.icrl.executor import EstimateTask, TrainResult, TrainTask, run_estimate, run_train
+from vcrl.jaxsetup import jax_defaults
+from vcrl.verify.estimate import Estimate
+
+#: The backend recipe: factory(config) -> Backend
+Factory = Callable[[dict], Backend]
+
+_BACKENDS: dict[str, Backend] = {}
+
+
+def recipe_key(factory: Factory, config: dict) -> str:
+    """One key per recipe: the factory's qualified name and the configuration's canonical JSON."""
+    text = json.dumps([factory.__module__, factory.__qualname__, config], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def backend(factory: Factory, config: dict) -> Backend:
+    """This process's backend for the recipe, built on first use."""
+    key = recipe_key(factory, config)
+    if key not in _BACKENDS:
+        os.environ.update(jax_defaults())
+        _BACKENDS[key] = factory(config)
+    return _BACKENDS[key]
+
+
+def where() -> str:
+    """This worker, for the records: host:pid."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory so far, in MiB (Linux reports KiB, macOS bytes)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (1024 * 1024) if sys.platform == "darwin" else peak / 1024
+
+
+def train(factory: Factory, config: dict, task: TrainTask) -> TrainResult:
+    """One training task in this worker."""
+    result = run_train(backend(factory, config), task, where())
+    return TrainResult(result.state, result.updates, result.seconds, result.worker, peak_rss_mib())
+
+
+def estimate(factory: Factory, config: dict, task: EstimateTask) -> Estimate:
+    """One rollout estimate in this worker."""
+    return run_estimate(backend(factory, config), task)
+
+
+def probe(factory: Factory | None = None, config: dict | None = None) -> dict[str, Any]:
+    """What the driver checks before any training: the worker imports this vcrl (its version), builds the run's
+    backend from the recipe when given (kept for the tasks that follow), and where it is."""
+    from vcrl import __version__
+
+    if factory is not None and config is not None:
+        backend(factory, config)
+    return {"vcrl": __version__, "python": sys.version.split()[0], "worker": where()}
