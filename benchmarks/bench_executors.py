@@ -23,7 +23,11 @@ The extrapolation to M machines (8 and 64) is on paper, from the measured
 per-iteration driver time, task time and overhead (see the report's text).  One uncounted local:1 run first fills a
 compilation cache that every child and worker then shares (warm starts).
 
-    python benchmarks/bench_executors.py [--variants local:1 local:2 process:2 ray:2] [--repeats 3] [--md FILE]
+A variant EXECUTOR:K:unpinned runs with VCRL_PIN_WORKERS=off: its workers
+are not pinned to cores of their own (`vcrl.executors.worker.pin`).
+
+    python benchmarks/bench_executors.py [--variants local:1 local:2 process:2 process:2:unpinned ray:2]
+        [--repeats 3] [--md FILE] [--json FILE]
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ from common import REPO, child_env, cpu_model, git_rev, table
 
 sys.path.insert(0, str(REPO))
 
-VARIANTS = ("local:1", "local:2", "process:2", "ray:2")
+VARIANTS = ("local:1", "local:2", "process:2", "process:2:unpinned", "ray:2")
 LAYOUT = REPO / "examples" / "grid" / "grid-5.yaml"
 TIME_KEYS = {"wall_time_s", "train_steps_per_s"}
 
@@ -136,8 +140,8 @@ def main() -> None:
         env = child_env(jax_cache=str(Path(tmp) / "jax-cache"))  # one warm compilation cache, workers included
         for rep in range(-1, args.repeats):  # repeat -1 fills the cache and is not counted
             for v in args.variants if rep >= 0 else ["local:1"]:
-                kind, k = v.split(":")
-                out = Path(tmp) / f"{kind}-{k}-{rep}"
+                kind, k, *how = v.split(":")  # EXECUTOR:K, or EXECUTOR:K:unpinned (VCRL_PIN_WORKERS=off)
+                out = Path(tmp) / f"{kind}-{k}-{'-'.join(how)}-{rep}"
                 cmd = [
                     sys.executable,
                     __file__,
@@ -150,7 +154,8 @@ def main() -> None:
                     str(out),
                 ]
                 t0 = time.perf_counter()
-                proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=env)
+                env_v = env | ({"VCRL_PIN_WORKERS": "off"} if "unpinned" in how else {})
+                proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=env_v)
                 if proc.returncode != 0:
                     raise SystemExit(f"{v} failed: {proc.stderr[-2000:]}")
                 r = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -177,16 +182,17 @@ def _med(xs) -> float:
 
 
 def report(runs: dict[str, list[dict]], args) -> str:
-    base = {v.split(":")[1]: runs[v] for v in runs if v.startswith("local:")}
+    base = {v.split(":")[1]: runs[v] for v in runs if v.startswith("local:") and v.count(":") == 1}
     local1 = runs.get("local:1")
     rows, stats = [], {}
     for v, rs in runs.items():
-        kind, k = v.split(":")
+        kind, k = v.split(":")[:2]
         ref = base.get(k)
         same = ref is not None and all(r["records"] == ref[0]["records"] for r in rs)
         same_rep = all(r["records"] == rs[0]["records"] for r in rs)
         wall = _med(r["summary"]["wall_s"] for r in rs)
-        over = [b["wall_s"] - max(b["task_s"]) for r in rs for b in r["batches"]]
+        # in process the tasks of a batch run one after the other; elsewhere at once
+        over = [b["wall_s"] - (sum if kind == "local" else max)(b["task_s"]) for r in rs for b in r["batches"]]
         task = [t for r in rs for b in r["batches"] for t in b["task_s"]]
         driver = [
             (r["summary"]["wall_s"] - sum(b["wall_s"] for b in r["batches"])) / max(1, r["summary"]["iterations"])
@@ -223,7 +229,8 @@ def report(runs: dict[str, list[dict]], args) -> str:
         "(summary.wall_time_s); *start s*: the executor's start (pool spawn or Ray start, and the probe); "
         "*process s*: the whole child process (imports, start, loop, exit); *speed-up*: local:1's loop time over "
         "this one's; *task s*: one training in its worker; *overhead ms*: a batch's driver-side wall time less its "
-        "slowest task's own time (dispatch, pickling policy states both ways, collection); *driver s/iter*: the "
+        "tasks' own time (the slowest one's where they run at once; for local their sum): dispatch, pickling "
+        "policy states both ways, collection; *driver s/iter*: the "
         "loop's time outside training per iteration (decomposition, exact verification, composite checks, "
         "checkpoint); *identical*: every iteration record (times aside) equal to local with the same K.\n\n"
         + table(
@@ -258,13 +265,15 @@ def extrapolation(stats: dict, runs: dict) -> str:
     ray = stats.get("ray:2") or stats.get("process:2")
     if ray is None or "local:1" not in runs:
         return ""
+    ray = ray | {"task": stats["local:1"]["task"]}  # a task alone on its machine, as on M machines
     n_train = runs["local:1"][0]["summary"]["iterations"]  # trainings the sequential run needed
     route = len(runs["local:1"][0]["summary"]["path"])
     lines = [
         "\n## Extrapolation to M machines (on paper)\n",
         "With M machines and K = M, an iteration costs the driver's time D, one task T and the overhead O "
-        "(the tasks of a batch run at once), so a run of I(K) iterations takes I(K) (D + T + O).  Measured here "
-        f"(ray:2, or process:2): D = {ray['driver']:.2f} s, T = {ray['task']:.2f} s, O = {ray['over'] * 1000:.0f} ms; "
+        "(the tasks of a batch run at once), so a run of I(K) iterations takes I(K) (D + T + O).  Measured here: "
+        f"D = {ray['driver']:.2f} s and O = {ray['over'] * 1000:.0f} ms (ray:2, or process:2), T = "
+        f"{ray['task']:.2f} s (local:1: a training with its machine to itself); "
         f"the sequential run needs {n_train} trainings, one per subsystem of its {route}-subsystem route.  ICRL "
         "trains only what the decomposition asks for, so I(K) >= the trainings of the most-trained subsystem "
         f"(1 here) and >= {n_train}/K: the speed-up is bounded by the route's width of work, not by M.\n",

@@ -123,6 +123,7 @@ def main() -> None:
                         f"{m['total_s']:.3f}",
                         f"< {goal:g} s: {'yes' if m['total_s'] < goal else 'no'}",
                         "yes" if m["proven"] else "no",
+                        "yes" if m["feasible"] else "no",
                         f"{r['rss']:.0f}",
                     ]
                 )
@@ -149,6 +150,7 @@ def main() -> None:
                 "per iteration s",
                 "goal",
                 "proven",
+                "feasible",
                 "peak RSS MiB (process)",
             ],
             rows,

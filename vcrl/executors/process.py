@@ -2,10 +2,11 @@
 
 The pool uses the *spawn* start method: JAX is multithreaded and a forked
 child of a process that has started JAX's threads can deadlock.  Each worker
-builds the backend once (`vcrl.executors.worker`) and inherits the driver's
-environment, vcrl's XLA thread limit included (`vcrl.jaxsetup`), so its
-numbers are the driver's.
+builds the backend once (`vcrl.executors.worker`), runs on a core of its
+own (`worker.pin`), and inherits the driver's environment, vcrl's XLA thread
+limit included (`vcrl.jaxsetup`), so its numbers are the driver's.
 
+Workers ignore Ctrl-C: the driver handles it and stops them (`close`).
 A worker that dies mid-task (killed, out of memory) breaks the pool: the
 pool is started again and every task without a result is submitted again,
 up to `max_retries` times.  Tasks are pure functions of their fields, so a
@@ -53,7 +54,10 @@ class ProcessExecutor:
         check_version(info, "process worker")
 
     def _start(self) -> None:
-        self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+        ctx = multiprocessing.get_context("spawn")
+        self._pool = ProcessPoolExecutor(
+            self.workers, mp_context=ctx, initializer=worker_module.start_pool_worker, initargs=(ctx.Value("i", 0),)
+        )
 
     def _pool_or_start(self) -> ProcessPoolExecutor:
         if self._pool is None:
@@ -98,6 +102,10 @@ class ProcessExecutor:
         return self._run(worker_module.estimate, tasks)
 
     def close(self) -> None:
+        """Stop the workers at once, a task still running included (after Ctrl-C, or an error in the driver)."""
         if self._pool is not None:
+            for proc in list((getattr(self._pool, "_processes", None) or {}).values()):
+                if proc.is_alive():
+                    proc.terminate()
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None

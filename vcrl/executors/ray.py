@@ -110,7 +110,12 @@ class RayExecutor:
 
     def _run(self, remote, tasks: Sequence[Any]) -> list[Any]:
         ray = self._ray
-        refs = [remote.remote(*self._recipe, t) for t in tasks]
+        # on a Ray instance of its own (this machine), a batch that runs all at once gets a core per task
+        # (worker.pin); on a cluster, whose nodes' cores are unknown here, or with more tasks than workers (a slot
+        # would be reused while its first task still runs), Ray and the OS place them
+        pinned = self._owned and len(tasks) <= self.workers
+        slots = [i if pinned else None for i in range(len(tasks))]
+        refs = [remote.remote(*self._recipe, t, s) for t, s in zip(tasks, slots, strict=True)]
         try:
             return list(ray.get(refs))
         except ray.exceptions.RayTaskError:  # the task itself raised: its error, as Ray re-raises it

@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 import resource
+import signal
 import socket
 import sys
 from collections.abc import Callable
@@ -26,7 +27,7 @@ from typing import Any
 
 from vcrl.icrl.backend import Backend
 from vcrl.icrl.executor import EstimateTask, TrainResult, TrainTask, run_estimate, run_train
-from vcrl.jaxsetup import jax_defaults
+from vcrl.jaxsetup import OFF, jax_defaults
 from vcrl.verify.estimate import Estimate
 
 #: The backend recipe: factory(config) -> Backend
@@ -50,6 +51,31 @@ def backend(factory: Factory, config: dict) -> Backend:
     return _BACKENDS[key]
 
 
+#: The cores this process may run on, read before any pinning (`pin`)
+CORES: tuple[int, ...] = tuple(sorted(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else ()
+
+
+def pin(slot: int | None) -> None:
+    """Run this process on one core, `CORES[slot % len(CORES)]` (nothing for None, or where Linux's affinity
+    call is missing).  Workers that share a machine each get their own core: unpinned, two JAX trainings on two
+    cores took 6.2 s and 8.2 s for what one takes 3.5 s alone (their threads contend and migrate), pinned 3.2 s
+    and 3.8 s (benchmarks/results/executors.md, process:2 against process:2:unpinned).  Pinning changes no number
+    a task computes; `VCRL_PIN_WORKERS=off` turns it off (a machine shared with other work)."""
+    if slot is not None and CORES and os.environ.get("VCRL_PIN_WORKERS", "").strip().lower() not in OFF:
+        os.sched_setaffinity(0, {CORES[slot % len(CORES)]})
+
+
+def start_pool_worker(counter) -> None:
+    """A process-pool worker's initializer: its own core (slots handed out in start order by `counter`, a
+    shared integer), and Ctrl-C left to the driver (SIGINT reaches the terminal's whole process group; the driver
+    stops the pool, and a worker interrupted mid-task would only print a traceback)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    with counter.get_lock():
+        slot = counter.value
+        counter.value += 1
+    pin(slot)
+
+
 def where() -> str:
     """This worker, for the records: host:pid."""
     return f"{socket.gethostname()}:{os.getpid()}"
@@ -61,14 +87,16 @@ def peak_rss_mib() -> float:
     return peak / (1024 * 1024) if sys.platform == "darwin" else peak / 1024
 
 
-def train(factory: Factory, config: dict, task: TrainTask) -> TrainResult:
-    """One training task in this worker."""
+def train(factory: Factory, config: dict, task: TrainTask, slot: int | None = None) -> TrainResult:
+    """One training task in this worker (on core `slot`, see `pin`, where the executor hands out slots)."""
+    pin(slot)
     result = run_train(backend(factory, config), task, where())
     return TrainResult(result.state, result.updates, result.seconds, result.worker, peak_rss_mib())
 
 
-def estimate(factory: Factory, config: dict, task: EstimateTask) -> Estimate:
-    """One rollout estimate in this worker."""
+def estimate(factory: Factory, config: dict, task: EstimateTask, slot: int | None = None) -> Estimate:
+    """One rollout estimate in this worker (on core `slot`)."""
+    pin(slot)
     return run_estimate(backend(factory, config), task)
 
 
