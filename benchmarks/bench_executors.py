@@ -177,6 +177,12 @@ def main() -> None:
         Path(args.md).write_text(text)
 
 
+def _shown(layout: str) -> str:
+    """A layout file relative to the repository, or a built-in name as given."""
+    path = Path(layout).resolve()
+    return str(path.relative_to(REPO)) if path.is_file() and path.is_relative_to(REPO) else layout
+
+
 def _med(xs) -> float:
     return float(statistics.median(xs))
 
@@ -223,7 +229,7 @@ def report(runs: dict[str, list[dict]], args) -> str:
     text = (
         "# Executors × batch size: steps, wall, speed-up, identical results\n\n"
         f"`python benchmarks/bench_executors.py --variants {' '.join(runs)} --repeats {args.repeats}` on "
-        f"`{Path(args.layout).resolve().relative_to(REPO)}` (seed 0, vcrl's default loop; {args.workers} workers), "
+        f"`{_shown(args.layout)}` (seed 0, vcrl's default loop; {args.workers} workers), "
         f"{time.strftime('%Y-%m-%d')}, on {cpu_model()} (2 cores, no GPU), vcrl {git_rev()}.  Medians over "
         f"{args.repeats} repeats, variants interleaved; each run in a fresh process.  *loop s*: the run "
         "(summary.wall_time_s); *start s*: the executor's start (pool spawn or Ray start, and the probe); "

@@ -393,6 +393,60 @@ def block_c4() -> str:
     return "\n".join(lines) + ("\n\n" + scale.group(0) if scale else "") + "\n"
 
 
+def _machine(path: Path) -> str:
+    cpu = re.search(r", on (.+?) \(\d+ cores", path.read_text())
+    return cpu.group(1) if cpu else "the benchmark machine"
+
+
+def block_executors() -> str:
+    """Executors x batch size on the grid, the memory line and the extrapolation, from executors.md."""
+    path = RESULTS / "executors.md"
+    text = path.read_text()
+    main, extra = md_tables(path)[:2]
+    cols = ["executor:K", "steps", "iterations", "loop s", "speed-up", "start s", "task s", "overhead ms"]
+    cols += ["identical", "driver RSS MiB", "worker RSS MiB"]
+    layout = re.search(r"on `([^`]+)` \(seed", text)
+    repeats = re.search(r"Medians over (\d+) repeats", text)
+    lines = [
+        f"On `{layout.group(1) if layout else '?'}`, {_machine(path)}, medians of {repeats.group(1) if repeats else '?'} "
+        "runs (`benchmarks/results/executors.md`; "
+        "*loop s* is the run itself, *start s* the executor's start, *task s* one training in its worker, "
+        "*overhead ms* a batch's wall time less its tasks' own):",
+        "",
+        "| " + " | ".join(cols) + " |",
+        "|" + "---|" * len(cols),
+    ]
+    lines += ["| " + " | ".join(r[c] for c in cols) + " |" for r in main]
+    memory = re.search(r"^Memory per subsystem: .*$", text, flags=re.M)
+    measured = re.search(r"Measured here: (.+?); the sequential", text)
+    lines += ["", memory.group(0) if memory else "", ""]
+    lines += [
+        "Extrapolated on paper to M machines with K = M (measured "
+        + (measured.group(1) if measured else "D, T, O")
+        + "; an iteration costs D + T + O):",
+        "",
+        "| " + " | ".join(extra[0]) + " |",
+        "|" + "---|" * len(extra[0]),
+    ]
+    lines += ["| " + " | ".join(r.values()) + " |" for r in extra]
+    return "\n".join(lines) + "\n"
+
+
+def block_scale() -> str:
+    """Synthesis plus planning per iteration at 1,000 and 10,000 subsystems, from scale.md."""
+    path = RESULTS / "scale.md"
+    cols = ["instance", "subsystems", "schedule", "decompose s", "plan s", "per iteration s", "goal", "proven"]
+    lines = [
+        f"Per ICRL iteration, besides training and estimation, on {_machine(path)} (`benchmarks/results/scale.md`, "
+        "medians):",
+        "",
+        "| " + " | ".join(cols) + " |",
+        "|" + "---|" * len(cols),
+    ]
+    lines += ["| " + " | ".join(r[c] for c in cols) + " |" for r in md_tables(path)[0]]
+    return "\n".join(lines) + "\n"
+
+
 def block_sb3() -> str:
     """SB3's PPO beside vcrl's JAX PPO on the labyrinth, from sb3-icrl.md."""
     per_run, medians = md_tables(RESULTS / "sb3-icrl.md")[:2]
@@ -548,6 +602,8 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "startup": block_startup,
     "sb3": block_sb3,
     "ball": block_ball,
+    "executors": block_executors,
+    "scale": block_scale,
     "commands": block_commands,
 }
 

@@ -145,6 +145,75 @@ def test_the_ray_executor_gives_the_local_run(local_batch2, ray_cluster, tmp_pat
     assert_same_run(local_batch2, out)
 
 
+def test_a_run_killed_locally_resumes_on_the_process_executor_to_the_same_end(local_batch2, tmp_path):
+    """The executor is not part of a run's configuration: SIGKILL a local run after its first checkpoint, resume
+    it with `--executor process`, and it ends as the uninterrupted local run."""
+    out = tmp_path / "run"
+    args = ["run", "labyrinth", "--seed", 0, "--out", out, "--no-report", "--batch", 2]
+    proc = subprocess.Popen(vcrl_cmd(*args), cwd=REPO, env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 300
+    while not (out / "state.json").exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    proc.stderr.close()
+    assert proc.returncode == -signal.SIGKILL  # killed mid-run, not finished
+    assert json.loads((out / "state.json").read_text())["status"] is None
+    r = subprocess.run(
+        vcrl_cmd("run", "--resume", out, "--no-report", "--executor", "process"),
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=cli_env(),
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr
+    assert_same_run(local_batch2, out)
+
+
+def test_ctrl_c_on_the_process_executor_exits_130_cleanly_and_resumes_to_the_same_end(local_batch2, tmp_path):
+    """SIGINT to the whole process group, as a terminal's Ctrl-C, while the workers train: exit 130, no
+    traceback from the driver or a worker, no worker left running; the run then resumes to the uninterrupted end."""
+    out = tmp_path / "run"
+    args = ["run", "labyrinth", "--seed", 0, "--out", out, "--no-report", "--batch", 2, "--executor", "process"]
+    proc = subprocess.Popen(
+        vcrl_cmd(*args),
+        cwd=REPO,
+        env=cli_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    assert proc.stderr is not None
+    lines = []
+    for line in proc.stderr:  # the progress lines: wait for the second batch's trainings to start
+        lines.append(line)
+        if "iteration 2: training" in line:
+            break
+    workers = [p.pid for p in psutil.Process(proc.pid).children(recursive=True)]
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGINT)
+    rest = proc.stderr.read()
+    proc.wait(timeout=120)
+    err = "".join(lines) + rest
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    assert workers and not [
+        pid for pid in workers if psutil.pid_exists(pid) and psutil.Process(pid).status() != "zombie"
+    ]
+    r = subprocess.run(
+        vcrl_cmd("run", "--resume", out, "--no-report"),
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=cli_env(),
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr
+    assert_same_run(local_batch2, out)
+
+
 # ---------------------------------------------------------------- a worker killed mid-task
 
 
