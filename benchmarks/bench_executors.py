@@ -197,8 +197,14 @@ def report(runs: dict[str, list[dict]], args) -> str:
         same = ref is not None and all(r["records"] == ref[0]["records"] for r in rs)
         same_rep = all(r["records"] == rs[0]["records"] for r in rs)
         wall = _med(r["summary"]["wall_s"] for r in rs)
-        # in process the tasks of a batch run one after the other; elsewhere at once
-        over = [b["wall_s"] - (sum if kind == "local" else max)(b["task_s"]) for r in rs for b in r["batches"]]
+        # in process the tasks of a batch run one after the other; elsewhere at once, where the batch fits the
+        # workers (a larger batch queues, and its wall time is no measure of the overhead)
+        over = [
+            b["wall_s"] - (sum if kind == "local" else max)(b["task_s"])
+            for r in rs
+            for b in r["batches"]
+            if kind == "local" or b["tasks"] <= args.workers
+        ] or [float("nan")]
         task = [t for r in rs for b in r["batches"] for t in b["task_s"]]
         driver = [
             (r["summary"]["wall_s"] - sum(b["wall_s"] for b in r["batches"])) / max(1, r["summary"]["iterations"])
@@ -235,8 +241,8 @@ def report(runs: dict[str, list[dict]], args) -> str:
         "(summary.wall_time_s); *start s*: the executor's start (pool spawn or Ray start, and the probe); "
         "*process s*: the whole child process (imports, start, loop, exit); *speed-up*: local:1's loop time over "
         "this one's; *task s*: one training in its worker; *overhead ms*: a batch's driver-side wall time less its "
-        "tasks' own time (the slowest one's where they run at once; for local their sum): dispatch, pickling "
-        "policy states both ways, collection; *driver s/iter*: the "
+        "tasks' own time (the slowest one's where they run at once, batches no larger than the workers; for "
+        "local their sum): dispatch, pickling policy states both ways, collection; *driver s/iter*: the "
         "loop's time outside training per iteration (decomposition, exact verification, composite checks, "
         "checkpoint); *identical*: every iteration record (times aside) equal to local with the same K.\n\n"
         + table(

@@ -432,6 +432,25 @@ def block_executors() -> str:
     return "\n".join(lines) + "\n"
 
 
+def block_batch() -> str:
+    """The batch size K against steps and wall time, on the labyrinth and the suite's parallel layout."""
+    lines = [
+        "| layout | executor:K | steps | iterations | loop s | speed-up | identical |",
+        "|---|---|---:|---:|---:|---:|---|",
+    ]
+    for name in ("labyrinth", "parallel"):
+        path = RESULTS / f"batch-{name}.md"
+        for r in md_tables(path)[0]:
+            row = [name, r["executor:K"], r["steps"], r["iterations"], r["loop s"], r["speed-up"], r["identical"]]
+            lines.append("| " + " | ".join(row) + " |")
+    return (
+        f"Seed 0, one run each, on {_machine(RESULTS / 'batch-labyrinth.md')} (`benchmarks/results/batch-*.md`, "
+        "`bench_executors.py --layout labyrinth` and `--layout examples/suite/parallel.yaml`):\n\n"
+        + "\n".join(lines)
+        + "\n"
+    )
+
+
 def block_scale() -> str:
     """Synthesis plus planning per iteration at 1,000 and 10,000 subsystems, from scale.md."""
     path = RESULTS / "scale.md"
@@ -604,6 +623,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "ball": block_ball,
     "executors": block_executors,
     "scale": block_scale,
+    "batch": block_batch,
     "commands": block_commands,
 }
 
