@@ -265,8 +265,8 @@ def report(runs: dict[str, list[dict]], args) -> str:
             rows,
         )
         + f"\n\nMemory per subsystem: policy (parameters) plus Adam state {any_run['policy_bytes'] / 1024:.1f} KiB; "
-        f"the whole policy state, with its {any_run['state_bytes'] / 1024:.1f} KiB including the vectorised "
-        "environments' states, is what crosses the wire per task, each way.\n"
+        f"the whole policy state, with its {any_run['state_bytes'] / 1024:.1f} KiB (the vectorised environments' "
+        "states included), is what crosses the wire per task, each way.\n"
     )
     text += extrapolation(stats, runs)
     return text

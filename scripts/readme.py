@@ -417,9 +417,16 @@ def block_executors() -> str:
         "|" + "---|" * len(cols),
     ]
     lines += ["| " + " | ".join(r[c] for c in cols) + " |" for r in main]
-    memory = re.search(r"^Memory per subsystem: .*$", text, flags=re.M)
+    kib = re.search(r"Adam state ([\d.]+) KiB; the whole policy state, with its ([\d.]+) KiB", text)
+    memory = (
+        f"Memory per subsystem: {float(kib.group(1)):,.0f} KiB of network parameters and Adam state; the whole "
+        f"policy state, its environments' states included, is {float(kib.group(2)):,.0f} KiB, and crosses the "
+        "wire once each way per task."
+        if kib
+        else ""
+    )
     measured = re.search(r"Measured here: (.+?); the sequential", text)
-    lines += ["", memory.group(0) if memory else "", ""]
+    lines += ["", memory, ""]
     lines += [
         "Extrapolated on paper to M machines with K = M (measured "
         + (measured.group(1) if measured else "D, T, O")
