@@ -19,14 +19,13 @@ peak RSS is reported.
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import resource
 import statistics
 import sys
 import time
 from pathlib import Path
 
-from common import cpu_model, git_rev, midtraining, table
+from common import cpu_model, git_rev, in_child, midtraining, table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -57,13 +56,7 @@ def _child(n: int, seed: int, repeats: int, queue) -> None:
 
 
 def measure(n: int, seed: int, repeats: int) -> dict:
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    p = ctx.Process(target=_child, args=(n, seed, repeats, q))
-    p.start()
-    res = q.get()
-    p.join()
-    return res
+    return in_child(_child, n, seed, repeats)
 
 
 def main() -> None:

@@ -141,3 +141,16 @@ def midtraining(spec, rng, fresh: bool = False):
         curve = [max(0.0, v - 2 * gain), max(0.0, v - gain), v] if v > 0 else []
         state.subsystems[c.name] = SubsystemRecord(curve=curve, capped=c.converged)
     return spec, state, Reach.from_delta(spec.task.delta)
+
+
+def in_child(target, *args):
+    """`target(*args, queue)` in a fresh spawned process, measured alone; what it puts on the queue."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=target, args=(*args, queue))
+    proc.start()
+    result = queue.get()
+    proc.join()
+    return result

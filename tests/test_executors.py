@@ -46,6 +46,12 @@ def local_batch2(tmp_path_factory) -> Path:
     return out
 
 
+def _vcrl_process(*args, cwd: Path = REPO) -> None:
+    """`vcrl ARGS` as a process of its own, which must succeed."""
+    r = subprocess.run(vcrl_cmd(*args), capture_output=True, text=True, cwd=cwd, env=cli_env(), timeout=600)
+    assert r.returncode == 0, r.stderr
+
+
 def _config(batch: int) -> dict:
     return experiment.resolve("labyrinth", {"loop": {"batch": batch}}, 0, None)
 
@@ -133,15 +139,7 @@ def test_the_ray_executor_gives_the_local_run(local_batch2, ray_cluster, tmp_pat
     """A real `vcrl run` process on the test run's Ray instance (`--address`)."""
     out = tmp_path / "run"
     args = ["run", "labyrinth", "--seed", 0, "--out", out, "--no-report", "--batch", 2]
-    r = subprocess.run(
-        vcrl_cmd(*args, "--executor", "ray", "--address", ray_cluster),
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-        env=cli_env(),
-        timeout=600,
-    )
-    assert r.returncode == 0, r.stderr
+    _vcrl_process(*args, "--executor", "ray", "--address", ray_cluster, cwd=tmp_path)
     assert_same_run(local_batch2, out)
 
 
@@ -159,16 +157,28 @@ def test_a_run_killed_locally_resumes_on_the_process_executor_to_the_same_end(lo
     proc.stderr.close()
     assert proc.returncode == -signal.SIGKILL  # killed mid-run, not finished
     assert json.loads((out / "state.json").read_text())["status"] is None
+    _vcrl_process("run", "--resume", out, "--no-report", "--executor", "process")
+    assert_same_run(local_batch2, out)
+
+
+def test_a_resume_refused_by_its_checks_starts_no_worker(local_batch2, tmp_path):
+    """A run directory that fails its checks (a train.csv row out of order) is refused, one line and exit 2,
+    before any worker starts: a worker left running would hold the terminal's pipes and the command would hang."""
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(local_batch2, copy)
+    lines = (copy / "train.csv").read_text().splitlines(keepends=True)
+    (copy / "train.csv").write_text("".join([lines[0], lines[2], lines[1], *lines[3:]]))
     r = subprocess.run(
-        vcrl_cmd("run", "--resume", out, "--no-report", "--executor", "process"),
+        vcrl_cmd("run", "--resume", copy, "--no-report", "--executor", "process"),
         capture_output=True,
         text=True,
         cwd=REPO,
         env=cli_env(),
-        timeout=600,
+        timeout=120,
     )
-    assert r.returncode == 0, r.stderr
-    assert_same_run(local_batch2, out)
+    assert r.returncode == 2 and len(r.stderr.splitlines()) == 1 and "train.csv" in r.stderr, r.stderr
 
 
 def test_ctrl_c_on_the_process_executor_exits_130_cleanly_and_resumes_to_the_same_end(local_batch2, tmp_path):
@@ -199,18 +209,17 @@ def test_ctrl_c_on_the_process_executor_exits_130_cleanly_and_resumes_to_the_sam
     err = "".join(lines) + rest
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
-    assert workers and not [
-        pid for pid in workers if psutil.pid_exists(pid) and psutil.Process(pid).status() != "zombie"
-    ]
-    r = subprocess.run(
-        vcrl_cmd("run", "--resume", out, "--no-report"),
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        env=cli_env(),
-        timeout=600,
-    )
-    assert r.returncode == 0, r.stderr
+    assert workers  # the pool's workers and multiprocessing's resource tracker, which goes once the driver has gone
+    alive = []
+    for pid in workers:
+        try:
+            psutil.Process(pid).wait(timeout=10)
+        except psutil.NoSuchProcess:
+            pass
+        except psutil.TimeoutExpired:
+            alive.append(pid)
+    assert not alive, [" ".join(psutil.Process(p).cmdline()) for p in alive]
+    _vcrl_process("run", "--resume", out, "--no-report")
     assert_same_run(local_batch2, out)
 
 

@@ -30,7 +30,7 @@ def python_blocks() -> list[str]:
 
 def test_python_api_example_runs():
     blocks = python_blocks()
-    assert len(blocks) == 3
+    assert len(blocks) == 4
     scope: dict = {}
     exec(compile(blocks[0], str(README), "exec"), scope)
     result, plan, mdp, best = scope["result"], scope["plan"], scope["mdp"], scope["best"]
@@ -70,6 +70,21 @@ def test_transfer_example_runs(tmp_path, monkeypatch):
     entry = scope["entry"]
     assert entry.basis == "exact" and entry.trained_in == "transfer-2"  # the lava room trains in labyrinth 2
     assert (tmp_path / "runs" / "tr" / "library" / "library.json").is_file()
+
+
+def test_executor_example_runs(tmp_path, monkeypatch):
+    """The fourth block, in a copy of examples/grid: a real batched run on the process executor, and the
+    generated 30 x 30 grid's spec."""
+    import shutil
+
+    shutil.copytree(REPO / "examples" / "grid", tmp_path / "examples" / "grid")
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    exec(compile(python_blocks()[3], str(README), "exec"), scope)
+    assert scope["summary"]["status"] == "satisfied"
+    lines = [json.loads(x) for x in (tmp_path / "runs" / "g3" / "iterations.jsonl").read_text().splitlines()]
+    assert any(len(r["batch"]) == 2 for r in lines)  # loop.batch 2 trained two at once
+    assert len(scope["spec"].subsystems) == 12 * 28**2 + 24 * 28 + 8 == 10_088  # the comment's count, by hand
 
 
 def test_two_setup_commands():

@@ -436,10 +436,11 @@ def resumed(
     backend, icrl_cfg = rebuild(rundir)
     loop = ICRL(backend, icrl_cfg, rundir, on_event)
     state = loop_state(rundir)
-    if state is not None:
-        loop.policies = rundir.load_policies(state, backend)  # every check of the directory before workers start
-    loop.executor = executor_for(backend, rundir.config(), executor, **executor_options)
     rundir.trim_train_log(state.iteration if state is not None else 0, backend.spec.names)
+    if state is not None:
+        loop.policies = rundir.load_policies(state, backend)
+    # last, once every check of the directory has passed: nothing after it can fail and leave workers running
+    loop.executor = executor_for(backend, rundir.config(), executor, **executor_options)
     return loop, state, rundir
 
 

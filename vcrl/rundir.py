@@ -595,8 +595,8 @@ def _train_rows(
     text: str, where: Path, names: Collection[str] | None = None, committed: int | None = None
 ) -> tuple[list[str], list[dict]]:
     """train.csv's columns and rows, checked to be what the run wrote: a header starting iteration, subsystem,
-    update; every row complete, its iteration and update counting up (1, 2, ... within an iteration), one subsystem
-    per iteration; and no row past the iteration after `committed` (rows of one uncommitted iteration can be
+    update; every row complete, its iteration counting up and its update counting 1, 2, ... within each training
+    of an iteration (one subsystem per iteration, or a batch of them one after the other); and no row past the iteration after `committed` (rows of one uncommitted iteration can be
     there after a crash).  Anything else raises RunDirError: a corrupted train.csv is refused, never trimmed."""
 
     def bad(problem: str) -> RunDirError:
@@ -613,6 +613,7 @@ def _train_rows(
         raise bad(f"its header is not {','.join(TRAIN_COLUMNS)},... with distinct column names")
     rows: list[dict] = []
     last: tuple[int, str, int] | None = None
+    batch: set[str] = set()  # the subsystems of the iteration so far (loop.batch > 1 trains several)
     for k, row in enumerate(body, 2):
         if len(row) != len(columns):
             raise bad(f"row {k} has {len(row)} fields, the header {len(columns)}")
@@ -628,10 +629,13 @@ def _train_rows(
             except ValueError:
                 raise bad(f"row {k}: {c} is {rec[c]!r}, not a number") from None
         here = (int(it), sub, int(up))
-        if last is not None and here[0] == last[0]:
-            ok = here[1] == last[1] and here[2] == last[2] + 1
+        if last is not None and here[0] == last[0]:  # the same training goes on, or the batch's next one starts
+            continued = here[1] == last[1] and here[2] == last[2] + 1
+            ok = continued or (here[1] not in batch and here[2] == 1)
         else:
             ok = here[2] == 1 and (last is None or here[0] > last[0])
+            batch = set()
+        batch.add(here[1])
         if not ok:
             raise bad(f"row {k} (iteration {it}, {sub}, update {up}) does not follow the row before it")
         if committed is not None and here[0] > committed + 1:
