@@ -398,6 +398,11 @@ def _machine(path: Path) -> str:
     return cpu.group(1) if cpu else "the benchmark machine"
 
 
+def _repeats(path: Path) -> str:
+    found = re.search(r"Medians over (\d+) repeats", path.read_text())
+    return found.group(1) if found else "?"
+
+
 def block_executors() -> str:
     """Executors x batch size on the grid, the memory line and the extrapolation, from executors.md."""
     path = RESULTS / "executors.md"
@@ -406,9 +411,8 @@ def block_executors() -> str:
     cols = ["executor:K", "steps", "iterations", "loop s", "speed-up", "start s", "task s", "overhead ms"]
     cols += ["identical", "driver RSS MiB", "worker RSS MiB"]
     layout = re.search(r"on `([^`]+)` \(seed", text)
-    repeats = re.search(r"Medians over (\d+) repeats", text)
     lines = [
-        f"On `{layout.group(1) if layout else '?'}`, {_machine(path)}, medians of {repeats.group(1) if repeats else '?'} "
+        f"On `{layout.group(1) if layout else '?'}`, {_machine(path)}, medians of {_repeats(path)} "
         "runs (`benchmarks/results/executors.md`; "
         "*loop s* is the run itself, *start s* the executor's start, *task s* one training in its worker, "
         "*overhead ms* a batch's wall time less its tasks' own):",
@@ -451,7 +455,8 @@ def block_batch() -> str:
             row = [name, r["executor:K"], r["steps"], r["iterations"], r["loop s"], r["speed-up"], r["identical"]]
             lines.append("| " + " | ".join(row) + " |")
     return (
-        f"Seed 0, one run each, on {_machine(RESULTS / 'batch-labyrinth.md')} (`benchmarks/results/batch-*.md`, "
+        f"Seed 0, medians of {_repeats(RESULTS / 'batch-labyrinth.md')} runs, on {_machine(RESULTS / 'batch-labyrinth.md')} "
+        "(`benchmarks/results/batch-*.md`, "
         "`bench_executors.py --layout labyrinth` and `--layout examples/suite/parallel.yaml`):\n\n"
         + "\n".join(lines)
         + "\n"
