@@ -77,7 +77,8 @@ class RayExecutor:
         self._ray = ray
         if address is not None:
             check_address(address)
-        self._owned = False
+        self._owned = False  # this executor connected (ray.init), so it disconnects (close)
+        self._local = False  # ... to a Ray instance it started on this machine, whose cores it may hand out
         if not ray.is_initialized():
             try:
                 ray.init(
@@ -91,7 +92,7 @@ class RayExecutor:
                 raise ExecutorError(
                     f"cannot connect to Ray at {address or 'a new local instance'}: {one_line(exc)}"
                 ) from None
-            self._owned = True
+            self._owned, self._local = True, address is None
         self.workers = int(workers or max(1, int(ray.cluster_resources().get("CPU", 1))))
         os.environ.update(jax_defaults())
         env = dict(runtime_env or {})
@@ -113,7 +114,7 @@ class RayExecutor:
         # on a Ray instance of its own (this machine), a batch that runs all at once gets a core per task
         # (worker.pin); on a cluster, whose nodes' cores are unknown here, or with more tasks than workers (a slot
         # would be reused while its first task still runs), Ray and the OS place them
-        pinned = self._owned and len(tasks) <= self.workers
+        pinned = self._local and len(tasks) <= self.workers
         slots = [i if pinned else None for i in range(len(tasks))]
         refs = [remote.remote(*self._recipe, t, s) for t, s in zip(tasks, slots, strict=True)]
         try:
