@@ -596,8 +596,9 @@ def _train_rows(
 ) -> tuple[list[str], list[dict]]:
     """train.csv's columns and rows, checked to be what the run wrote: a header starting iteration, subsystem,
     update; every row complete, its iteration counting up and its update counting 1, 2, ... within each training
-    of an iteration (one subsystem per iteration, or a batch of them one after the other); and no row past the iteration after `committed` (rows of one uncommitted iteration can be
-    there after a crash).  Anything else raises RunDirError: a corrupted train.csv is refused, never trimmed."""
+    of an iteration (one subsystem per iteration, or a batch of them one after the other); and no row past the
+    iteration after `committed` (rows of one uncommitted iteration can be there after a crash).  Anything else
+    raises RunDirError: a corrupted train.csv is refused, never trimmed."""
 
     def bad(problem: str) -> RunDirError:
         return RunDirError(f"{where} is not a valid training log: {problem}")

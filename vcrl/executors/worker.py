@@ -3,9 +3,10 @@
 A worker gets a picklable recipe for the backend, `(factory, config)`: a
 top-level function and the run's resolved configuration (for vcrl's own
 runs, `vcrl.experiment.build_backend` and config.yaml as a dict), so it
-builds exactly the backend the driver has, and nothing but the recipe and
-the tasks crosses the wire.  The backend is kept for the life of the
-process (building one compiles its JAX functions), keyed by the recipe.
+builds exactly the backend the driver has, and nothing but the recipe, the
+tasks and their results crosses the wire.  The backend is kept for the
+life of the process, keyed by the recipe: building it, and tracing PPO in
+its first training, take seconds.
 
 Before JAX is imported here, the worker takes vcrl's JAX settings
 (`vcrl.jaxsetup`), the XLA thread limit among them, which every vcrl
