@@ -10,6 +10,18 @@ the ten checkpoints.  Settings are PPOConfig overrides of the paper's
 (`vcrl/learn/ppo.py`); `paper` is none.  One process per setting, settings
 one after the other, JAX on the CPU.
 
+Beside the learners the report computes exact ceilings, which need no training:
+
+- sigma*, and sigma* of the policies that pass no door but c4's own
+  (`optimal_subtask_success(avoid=Layout.foreign_door_states("c4"))`,
+  Pmax [ !other doors U<=T_c exit ]): the part of sigma* that needs a tour
+  through other rooms, with the nominal route of the `optimal` trainer's table;
+- per setting, the exact success of the best stationary policy for the
+  setting's own training objective (reward 1 at the exit, lava 0, discount
+  gamma, time-outs bootstrapped, so the infinite-horizon discounted value):
+  the greedy policy of `reach_q_values` at that discount.  A learner that
+  solves its objective perfectly reaches this number and no more.
+
     python benchmarks/bench_c4.py                                 # every setting, seeds 0-9
     python benchmarks/bench_c4.py --settings paper gamma-0.999 --seeds 0 1
     python benchmarks/bench_c4.py --md benchmarks/results/c4-learner.md
@@ -27,6 +39,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from common import cpu_model, git_rev, table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -38,6 +51,7 @@ SETTINGS: dict[str, tuple[dict, str]] = {
     "entropy-0.01": ({"ent_coef": 0.01}, "entropy bonus 0.01"),
     "gamma-0.999": ({"gamma": 0.999}, "discount 0.999: a safe detour costs less than under 0.99"),
     "gamma-1": ({"gamma": 1.0}, "undiscounted: the return is the reach indicator itself"),
+    "gamma-0.9999": ({"gamma": 0.9999}, "discount 0.9999: its objective's optimum takes the tour through other rooms"),
     "gamma-0.999-long": ({"gamma": 0.999, "n_steps": 256}, "discount 0.999 and 8 x 256 rollouts"),
     "lr-1e-3": ({"learning_rate": 1e-3}, "learning rate 1e-3 (4x)"),
     "entropy-0.05-long": ({"ent_coef": 0.05, "n_steps": 256}, "entropy bonus 0.05 and 8 x 256 rollouts"),
@@ -103,29 +117,81 @@ def summarise(res: dict) -> dict:
     }
 
 
-def stationary_reference() -> float:
-    """c4's exact success under vcrl's `optimal` trainer: the greedy policy of finite-horizon value iteration
-    with T_c steps to go, a stationary policy (the kind PPO learns), against sigma*, which may use the clock."""
-    from vcrl.backends import LabyrinthBackend
+def objective_optimum(backend, gamma: float) -> float | None:
+    """Exact success within T_c of the best stationary policy for PPO's discounted objective at `gamma`.
+
+    That objective (reward 1 on reaching the exit, 0 on lava, time-outs
+    bootstrapped) is the infinite-horizon value E[gamma^steps; exit reached];
+    its greedy policy comes from value iteration to convergence.  None for
+    gamma = 1, where every action that keeps the exit reachable ties.
+    """
+    import math
+
     from vcrl.verify import subsystem_success
+    from vcrl.verify.policies import reach_q_values
+
+    if gamma >= 1.0:
+        return None
+    sub = backend.spec.subsystem("c4")
+    q = reach_q_values(backend.mdp, sub.exit, discount=gamma, iterations=min(200_000, math.ceil(40 / (1 - gamma))))
+    table = np.eye(q.shape[1])[q.argmax(axis=1)]
+    return float(subsystem_success(backend.mdp, sub, table).infimum)
+
+
+def nominal_route(backend, table: np.ndarray) -> tuple[int, list[tuple[int, int]]]:
+    """Steps of the route `table` takes from c4's entry when no action slips, and the other doors it passes."""
+    mdp, sub, layout = backend.mdp, backend.spec.subsystem("c4"), backend.layout
+    other = {(x, y) for x, y, _ in layout.foreign_door_states("c4")}
+    s, steps, doors = mdp.index[tuple(sub.entry)[0]], 0, []
+    exits = set(mdp.indices(sub.exit).tolist())
+    while s not in exits and steps < sub.horizon:
+        a = int(table[s].argmax())
+        s = int(mdp.next_states[s, a, mdp.probs[s, a].argmax()])
+        steps += 1
+        cell = mdp.states[s][:2]
+        if cell in other and (not doors or doors[-1] != cell):
+            doors.append(cell)
+    return steps, doors
+
+
+def ceilings(settings: list[str]) -> dict:
+    """The exact numbers the learners are measured against (see the module docstring)."""
+    from vcrl.backends import LabyrinthBackend
+    from vcrl.verify import optimal_subtask_success, subsystem_success
 
     be = LabyrinthBackend("labyrinth", trainer="optimal")
-    policy = be.train("c4", None, 1, 0)
-    return float(subsystem_success(be.mdp, be.spec.subsystem("c4"), be.table("c4", policy)).infimum)
+    sub = be.spec.subsystem("c4")
+    table = be.table("c4", be.train("c4", None, 1, 0))
+    confined = optimal_subtask_success(
+        be.mdp, sub.entry, sub.exit, sub.horizon, avoid=be.layout.foreign_door_states("c4")
+    ).infimum
+    steps, doors = nominal_route(be, table)
+    gammas = {SETTINGS[s][0].get("gamma", 0.99) for s in settings}
+    return {
+        "sigma": float(be.capability_bounds()["c4"]),
+        "confined": float(confined),
+        "stationary": float(subsystem_success(be.mdp, sub, table).infimum),
+        "route_steps": steps,
+        "route_doors": doors,
+        "objective": {str(g): objective_optimum(be, g) for g in sorted(gammas)},
+    }
 
 
-def report(results: list[dict], args, reference: float) -> str:
-    sigma = results[0]["sigma"]
+def report(results: list[dict], args, ref: dict) -> str:
+    sigma, confined = results[0]["sigma"], ref["confined"]
     rows = []
     for res in results:
         s = summarise(res)
+        best = ref["objective"][str(SETTINGS[s["setting"]][0].get("gamma", 0.99))]
         rows.append(
             [
                 f"`{s['setting']}`",
                 SETTINGS[s["setting"]][1],
+                "-" if best is None else f"{best:.4f}",
                 f"{s['median_final']:.4f}",
                 f"{s['min_final']:.4f}",
                 f"{s['ratio']:.3f}",
+                f"{s['median_final'] / confined:.3f}",
                 f"{s['median_best']:.4f}",
                 f"{s['reached']}/{s['seeds']}",
                 "-" if s["median_first"] is None else f"{s['median_first']:,}",
@@ -138,7 +204,9 @@ def report(results: list[dict], args, reference: float) -> str:
         f"`python benchmarks/bench_c4.py` (seeds {', '.join(map(str, args.seeds))}; {args.steps:,} steps in chunks of "
         f"{args.chunk:,}; exact success from c4's entry state after each chunk), {time.strftime('%Y-%m-%d')}, "
         f"on {cpu_model()} (2 cores, no GPU), vcrl {git_rev()}.  sigma* of c4 = {sigma:.4f}; the goal: median "
-        f"exact success >= {TARGET} (optimality ratio >= {TARGET / sigma:.3f}) within {args.steps:,} steps."
+        f"exact success >= {TARGET} (optimality ratio >= {TARGET / sigma:.3f}) within {args.steps:,} steps.  "
+        f"Policies that pass no door but c4's own reach at most {confined:.4f} (sigma* without other doors, "
+        f"Pmax [ !other doors U<=T_c exit ])."
         + (
             " Settings were run in more than one invocation (`--add-to`), one setting per process."
             if args.add_to
@@ -149,19 +217,32 @@ def report(results: list[dict], args, reference: float) -> str:
     cols = [
         "setting",
         "what",
+        "its objective's optimum (exact)",
         f"exact at {args.steps // 1000}k: median",
         "min",
         "optimality ratio (median / sigma*)",
+        "median / sigma* without other doors",
         "best checkpoint: median",
         f"seeds >= {TARGET} at a checkpoint",
         f"steps to {TARGET}: median",
         "wall s (all seeds)",
         "peak RSS MiB",
     ]
+    doors = ", ".join(f"({x}, {y})" for x, y in ref["route_doors"])
+    inside = [g for g, v in ref["objective"].items() if v is not None and v <= confined + 1e-9]
+    outside = [g for g, v in ref["objective"].items() if v is not None and v > confined + 1e-9]
     foot = (
         f"\nFor scale: vcrl's `optimal` trainer (value iteration, acting greedily with T_c steps to go, a "
-        f"stationary policy like PPO's) reaches {reference:.4f} on c4 (optimality ratio {reference / sigma:.3f}); "
-        f"sigma* itself may need the clock.\n"
+        f"stationary policy like PPO's) reaches {ref['stationary']:.4f} on c4 (optimality ratio "
+        f"{ref['stationary'] / sigma:.3f}); sigma* itself may need the clock.\n\n"
+        f"Where sigma* comes from: without a slip, the `optimal` trainer's policy takes {ref['route_steps']} steps "
+        f"from c4's entry and passes the other doors {doors}: back through the start room, across the top room, "
+        f"down the east room, along the bottom corridor and up the room below c4, entering c4's exit door from "
+        f"the south.  A policy that stays in c4's room (and may turn in the start room) reaches at most "
+        f'{confined:.4f}, so every success above it needs that tour.  "Its objective\'s optimum" is the exact '
+        f"success of the best stationary policy for the setting's own discounted objective: at gamma "
+        f"{', '.join(inside) or '(none)'} a perfect learner stays in the room, at gamma {', '.join(outside) or '(none)'} "
+        f"it would take the tour.\n"
     )
     return head + table(cols, rows) + "\n" + foot
 
@@ -186,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
         res = run_setting(setting, args.seeds, args.steps, args.chunk)
         print(json.dumps(summarise(res)), flush=True)
         results.append(res)
-    text = report(results, args, stationary_reference())
+    text = report(results, args, ceilings([r["setting"] for r in results]))
     print(text)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))

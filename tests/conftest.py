@@ -290,17 +290,25 @@ def reach_within(mdp, policies, exit_states, horizon: int) -> np.ndarray:
 def storm_bounded_pmax(mdp, subtasks) -> dict:
     """sigma*(s) = Pmax=? [F<=T "exit"] by Storm on the PRISM export, for every MDP state.
 
-    `subtasks` maps a name to (exit states, horizon); lava states are left out
-    of the exit label (lava wins) and are absorbing in the export. The model is
-    built once, with one label per subtask. Returns name -> (S,) array.
+    `subtasks` maps a name to (exit states, horizon) or (exit states, horizon,
+    avoid states); with avoid states the property is Pmax=? [!"avoid" U<=T
+    "exit"].  Lava states are left out of the exit label (lava wins) and are
+    absorbing in the export. The model is built once, with the labels of
+    every subtask. Returns name -> (S,) array.
     """
     import stormpy
 
     from vcrl.envs.export import mdp_to_prism
 
     lava = {mdp.states[i] for i in np.flatnonzero(mdp.absorbing)}
-    names = {name: f"exit{i}" for i, name in enumerate(subtasks)}
-    labels = {names[name]: [s for s in exit_ if s not in lava] for name, (exit_, _) in subtasks.items()}
+    labels, props = {}, {}
+    for i, (name, (exit_, horizon, *rest)) in enumerate(subtasks.items()):
+        avoid = set(rest[0]) if rest else set()
+        labels[f"exit{i}"] = [s for s in exit_ if s not in lava and s not in avoid]
+        props[name] = f'F<={int(horizon)} "exit{i}"'
+        if avoid:
+            labels[f"avoid{i}"] = sorted(avoid)
+            props[name] = f'!"avoid{i}" U<={int(horizon)} "exit{i}"'
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "mdp.prism"
         path.write_text(mdp_to_prism(mdp, labels=labels))
@@ -313,8 +321,8 @@ def storm_bounded_pmax(mdp, subtasks) -> dict:
     index = np.array([model.state_valuations.get_value(sid, var) for sid in range(model.nr_states)])
     assert sorted(index) == list(range(mdp.n_states))
     out = {}
-    for name, (_, horizon) in subtasks.items():
-        prop = stormpy.parse_properties(f'Pmax=? [F<={int(horizon)} "{names[name]}"]', program)[0]
+    for name, formula in props.items():
+        prop = stormpy.parse_properties(f"Pmax=? [{formula}]", program)[0]
         result = stormpy.model_checking(model, prop)
         values = np.empty(mdp.n_states)
         values[index] = [result.get_value(sid) for sid in range(model.nr_states)]

@@ -169,13 +169,15 @@ def brute_success(mdp, pi, start, exit_set, horizon) -> float:
     return math.fsum(brute_exit_distribution(mdp, pi, start, exit_set, horizon).values())
 
 
-def expectimax(mdp, start, exit_set, horizon) -> float:
-    """The best reach probability of any history-dependent policy: max over actions at every history node."""
+def expectimax(mdp, start, exit_set, horizon, avoid=frozenset()) -> float:
+    """The best reach probability of any history-dependent policy: max over actions at every history node.
+
+    A history that enters `avoid` fails (the constrained objective !avoid U<=T exit)."""
     lava = mdp.absorbing
 
     def best(history):
         s = history[-1]
-        if lava[s]:
+        if lava[s] or s in avoid:
             return 0.0
         if s in exit_set:
             return 1.0
@@ -341,6 +343,24 @@ def test_optimal_success_equals_history_expectimax(seed, horizon):
     assert set(np.unique(table)) <= {0.0, 1.0} and np.all(table.sum(axis=1) == 1.0)
     chosen = table.argmax(axis=1)
     assert np.all(q[np.arange(len(q)), chosen] >= q.max(axis=1) - 1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(SEEDS, st.integers(0, 4))
+def test_constrained_optimum_equals_history_expectimax(seed, horizon):
+    """optimal_subtask_success(avoid=A) is the best of the policies that never enter A (avoid wins over exit)."""
+    rng = np.random.default_rng(seed)
+    mdp = random_mdp(rng, n_actions=int(rng.integers(1, 3)))
+    states = list(range(mdp.n_states))
+    exit_set = {int(s) for s in rng.choice(states, size=int(rng.integers(1, 3)), replace=False)}
+    avoid = {int(s) for s in rng.choice(states, size=int(rng.integers(1, 3)), replace=False)}
+    best = optimal_subtask_success(mdp, states, exit_set, horizon, avoid=avoid)
+    oracle = [expectimax(mdp, s, exit_set, horizon, frozenset(avoid)) for s in states]
+    np.testing.assert_allclose(best.values, oracle, rtol=0, atol=1e-12)
+    free = optimal_subtask_success(mdp, states, exit_set, horizon)
+    assert np.all(best.values <= free.values + 1e-12)
+    assert all(best.values[s] == 0.0 for s in avoid)
+    np.testing.assert_array_equal(optimal_subtask_success(mdp, states, exit_set, horizon, avoid=()).values, free.values)
 
 
 def test_subtask_conventions():

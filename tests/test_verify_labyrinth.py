@@ -17,6 +17,7 @@ from vcrl.verify import (
     induced_dtmc,
     optimal_q_values,
     optimal_subsystem_success,
+    optimal_subtask_success,
     optimal_upper_bounds,
     simulate_composite,
     simulate_subtask,
@@ -99,6 +100,30 @@ def test_greedy_optimal_table(labyrinth):
         best = optimal_subsystem_success(mdp, c).infimum
         assert sigma <= best + 1e-12
         assert sigma >= best - 0.02, c.name  # c4: 0.9755 against 0.9877, the others equal to 1e-4
+
+
+def test_sigma_star_without_other_doors_matches_storm(labyrinth):
+    """Pmax [ !other doors U<=T_c exit ] per subsystem equals Storm's; only c4's sigma* needs other rooms.
+
+    The numbers quoted in bench_c4.py and the README: c4's sigma* is 0.9877, but
+    a policy that passes no door besides c4's own reaches at most 0.9411 (the
+    rest of sigma* is a tour through four other rooms that enters the exit door
+    from the south), below the 0.965 that issue 14 asks of a learner.
+    """
+    layout, mdp, spec = labyrinth
+    avoid = {c.name: layout.foreign_door_states(c.name) for c in spec.subsystems}
+    storm = storm_bounded_pmax(mdp, {c.name: (c.exit, c.horizon, avoid[c.name]) for c in spec.subsystems})
+    confined, free = {}, {}
+    for c in spec.subsystems:
+        res = optimal_subtask_success(mdp, c.entry, c.exit, c.horizon, avoid=avoid[c.name])
+        np.testing.assert_allclose(res.state_values, storm[c.name], rtol=0, atol=1e-9, err_msg=c.name)
+        confined[c.name], free[c.name] = res.infimum, optimal_subsystem_success(mdp, c).infimum
+        assert confined[c.name] <= free[c.name] + 1e-12
+    assert confined["c4"] == pytest.approx(0.9411, abs=5e-5)
+    assert free["c4"] - confined["c4"] > 0.04
+    assert all(free[n] - confined[n] < 1e-4 for n in free if n != "c4")
+    # the avoided states are exactly the other door cells, in every direction
+    assert {(x, y) for x, y, _ in avoid["c4"]} == set(layout.doors) - {(3, 5), (5, 10)}
 
 
 def test_subsystem_success_matches_independent_dp(labyrinth):

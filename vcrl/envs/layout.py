@@ -191,6 +191,17 @@ class Layout:
     def doors(self) -> tuple[tuple[int, int], ...]:
         return self.cells_of("D")
 
+    def foreign_door_states(self, name: str) -> frozenset:
+        """The states on every door cell except subsystem `name`'s entry and exit cells.
+
+        As `vcrl.verify.optimal_subtask_success(..., avoid=...)` they give the
+        best success of policies that pass no other door: on the paper's
+        labyrinth, how much of c4's sigma* needs a tour through other rooms.
+        """
+        c = self.subsystem(name)
+        own = {(x, y) for x, y, _ in (*c.entry, *c.exit)}
+        return frozenset((x, y, d) for x, y in self.doors if (x, y) not in own for d in range(4))
+
     @property
     def lava(self) -> tuple[tuple[int, int], ...]:
         return self.cells_of("L")

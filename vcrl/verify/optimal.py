@@ -7,6 +7,11 @@ trainer's deterministic stationary policy). The recursion, with exit and
 lava states held fixed (lava wins, as everywhere in this package):
 
     V_0 = 1_F,  Q_k(s, a) = sum_s' P(s, a, s') V_{k-1}(s'),  V_k = max_a Q_k off F and lava.
+
+`optimal_subtask_success(..., avoid=A)` is the constrained variant, PCTL's
+Pmax [ !A U<=T F ]: states of A fail like lava (and win over F), so it is
+the best success of policies that never enter A, for example a subsystem
+that must not leave its room.
 """
 
 from __future__ import annotations
@@ -48,9 +53,11 @@ def _backup(mdp: TabularMDP, value: np.ndarray) -> np.ndarray:
     return (_step_matrix(mdp) @ value).reshape(mdp.n_states, mdp.n_actions)
 
 
-def _optimal_values(mdp: TabularMDP, exit_mask: np.ndarray, steps: int) -> np.ndarray:
-    """V_steps of the recursion above (exit_mask already excludes lava)."""
+def _optimal_values(mdp: TabularMDP, exit_mask: np.ndarray, steps: int, avoid: np.ndarray | None = None) -> np.ndarray:
+    """V_steps of the recursion above (exit_mask already excludes lava); `avoid` states are held at 0."""
     free = ~exit_mask & ~mdp.absorbing
+    if avoid is not None:
+        exit_mask, free = exit_mask & ~avoid, free & ~avoid
     value = exit_mask.astype(float)
     for _ in range(steps):
         value = np.where(free, _backup(mdp, value).max(axis=1), value)
@@ -88,7 +95,12 @@ def greedy_optimal_table(mdp: TabularMDP, exit_states: Collection[State], horizo
 
 
 def optimal_subtask_success(
-    mdp: TabularMDP, entry: Collection[State], exit: Collection[State], horizon: int
+    mdp: TabularMDP,
+    entry: Collection[State],
+    exit: Collection[State],
+    horizon: int,
+    *,
+    avoid: Collection[State] = (),
 ) -> SubtaskResult:
     """sigma*_c(s) = max over all policies of P^s(<>_{<=T} F_c), by finite-horizon value iteration (V_T above).
 
@@ -96,10 +108,16 @@ def optimal_subtask_success(
     depends on (state, steps left) is optimal among all history-dependent
     ones, so V_T is the best any policy can do; its infimum over I_c is a
     hard cap on p_c, like the refinement's UBConst (Section 5.2), that no training can beat.
+    With `avoid`, the best of the policies that never enter those states
+    (Pmax [ !avoid U<=T F_c ]); an entry state in `avoid` fails at once.
     """
     horizon = _check_horizon(horizon)
     entry_idx = _state_indices(mdp, entry, "entry")
-    value = _optimal_values(mdp, _exit_mask(mdp, exit), horizon)
+    mask, avoid = None, list(avoid)
+    if avoid:
+        mask = np.zeros(mdp.n_states, bool)
+        mask[_state_indices(mdp, avoid, "avoid")] = True
+    value = _optimal_values(mdp, _exit_mask(mdp, exit), horizon, mask)
     return _subtask_result(mdp, entry_idx, np.clip(value, 0.0, 1.0), horizon)
 
 
