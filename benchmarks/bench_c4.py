@@ -24,8 +24,9 @@ Beside the learners the report computes exact ceilings, which need no training:
 
     python benchmarks/bench_c4.py                                 # every setting, seeds 0-9
     python benchmarks/bench_c4.py --settings paper gamma-0.999 --seeds 0 1
-    python benchmarks/bench_c4.py --md benchmarks/results/c4-learner.md
-    python benchmarks/bench_c4.py --settings lr-1e-3 --add-to c4.json --json c4.json   # one more setting
+    python benchmarks/bench_c4.py --json benchmarks/results/c4-learner.json --md benchmarks/results/c4-learner.md
+    python benchmarks/bench_c4.py --settings lr-1e-3 --add-to benchmarks/results/c4-learner.json \
+        --json c4.json --md c4.md                                 # one more setting beside the committed curves
 """
 
 from __future__ import annotations

@@ -389,8 +389,9 @@ def block_c4() -> str:
     head = list(rows[0])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r[h] for h in head) + " |" for r in rows]
-    scale = re.search(r"^For scale: .*$", path.read_text(), flags=re.M)
-    return "\n".join(lines) + ("\n\n" + scale.group(0) if scale else "") + "\n"
+    text = path.read_text()
+    notes = [m.group(0) for m in re.finditer(r"^(For scale|Where sigma\* comes from): .*$", text, flags=re.M)]
+    return "\n".join(lines) + "".join("\n\n" + n for n in notes) + "\n"
 
 
 def _machine(path: Path) -> str:
