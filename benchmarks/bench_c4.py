@@ -7,8 +7,10 @@ and they reach about 0.93.  Each setting trains c4 from scratch, as ICRL does
 exact success from c4's entry state on the policy's action table (vcrl's
 value iteration over the 1600-state model), so "within 500k" means at one of
 the ten checkpoints.  Settings are PPOConfig overrides of the paper's
-(`vcrl/learn/ppo.py`); `paper` is none.  One process per setting, settings
-one after the other, JAX on the CPU.
+(`vcrl/learn/ppo.py`); `paper` is none; `model-based` is another learner,
+vcrl's model-based trainer (`vcrl/backends/model_based.py`, its default
+settings).  One process per setting, settings one after the other, JAX on
+the CPU.
 
 Beside the learners the report computes exact ceilings, which need no training:
 
@@ -20,7 +22,10 @@ Beside the learners the report computes exact ceilings, which need no training:
   setting's own training objective (reward 1 at the exit, lava 0, discount
   gamma, time-outs bootstrapped, so the infinite-horizon discounted value):
   the greedy policy of `reach_q_values` at that discount.  A learner that
-  solves its objective perfectly reaches this number and no more.
+  solves its objective perfectly reaches this number and no more.  For
+  `model-based`, whose objective is the reach probability within T_c, it is
+  the `optimal` trainer's: the stationary policy greedy with T_c steps to go
+  on the true model.
 
     python benchmarks/bench_c4.py                                 # every setting, seeds 0-9
     python benchmarks/bench_c4.py --settings paper gamma-0.999 --seeds 0 1
@@ -57,6 +62,11 @@ SETTINGS: dict[str, tuple[dict, str]] = {
     "lr-1e-3": ({"learning_rate": 1e-3}, "learning rate 1e-3 (4x)"),
     "entropy-0.05-long": ({"ent_coef": 0.05, "n_steps": 256}, "entropy bonus 0.05 and 8 x 256 rollouts"),
 }
+MODEL_BASED = "model-based"
+SETTINGS[MODEL_BASED] = (
+    {},
+    "vcrl's model-based trainer (`--trainer model-based`): learns the dynamics, plans with T_c steps to go",
+)
 TARGET = 0.965  # the issue's goal for the best setting: median exact success within 500k steps
 
 
@@ -65,7 +75,10 @@ def _child(setting: str, seeds: list[int], steps: int, chunk: int, queue) -> Non
     from vcrl.icrl.loop import derive_seed
     from vcrl.verify import subsystem_success
 
-    be = LabyrinthBackend("labyrinth", ppo=SETTINGS[setting][0])
+    if setting == MODEL_BASED:
+        be = LabyrinthBackend("labyrinth", trainer="model-based")
+    else:
+        be = LabyrinthBackend("labyrinth", ppo=SETTINGS[setting][0])
     sigma = be.capability_bounds()["c4"]
     k = be.spec.names.index("c4")
     sub = be.spec.subsystem("c4")
@@ -84,6 +97,7 @@ def _child(setting: str, seeds: list[int], steps: int, chunk: int, queue) -> Non
             "sigma": float(sigma),
             "runs": out,
             "wall_s": time.perf_counter() - t0,
+            "cpu": cpu_model(),
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         }
     )
@@ -167,7 +181,7 @@ def ceilings(settings: list[str]) -> dict:
         be.mdp, sub.entry, sub.exit, sub.horizon, avoid=be.layout.foreign_door_states("c4")
     ).infimum
     steps, doors = nominal_route(be, table)
-    gammas = {SETTINGS[s][0].get("gamma", 0.99) for s in settings}
+    gammas = {SETTINGS[s][0].get("gamma", 0.99) for s in settings if s != MODEL_BASED}
     return {
         "sigma": float(be.capability_bounds()["c4"]),
         "confined": float(confined),
@@ -178,12 +192,23 @@ def ceilings(settings: list[str]) -> dict:
     }
 
 
+def _by_cpu(results: list[dict]) -> dict[str, list[str]]:
+    """CPU model -> the settings measured on it (a result without a `cpu` field is this machine's)."""
+    out: dict[str, list[str]] = {}
+    for r in results:
+        out.setdefault(r.get("cpu") or cpu_model(), []).append(r["setting"])
+    return out
+
+
 def report(results: list[dict], args, ref: dict) -> str:
     sigma, confined = results[0]["sigma"], ref["confined"]
     rows = []
     for res in results:
         s = summarise(res)
-        best = ref["objective"][str(SETTINGS[s["setting"]][0].get("gamma", 0.99))]
+        if s["setting"] == MODEL_BASED:
+            best = ref["stationary"]
+        else:
+            best = ref["objective"][str(SETTINGS[s["setting"]][0].get("gamma", 0.99))]
         rows.append(
             [
                 f"`{s['setting']}`",
@@ -195,7 +220,7 @@ def report(results: list[dict], args, ref: dict) -> str:
                 f"{s['median_final'] / confined:.3f}",
                 f"{s['median_best']:.4f}",
                 f"{s['reached']}/{s['seeds']}",
-                "-" if s["median_first"] is None else f"{s['median_first']:,}",
+                "-" if s["median_first"] is None else f"{s['median_first']:,.0f}",
                 f"{s['wall_s']:.0f}",
                 f"{s['rss']:.0f}",
             ]
@@ -209,7 +234,10 @@ def report(results: list[dict], args, ref: dict) -> str:
         f"Policies that pass no door but c4's own reach at most {confined:.4f} (sigma* without other doors, "
         f"Pmax [ !other doors U<=T_c exit ])."
         + (
-            " Settings were run in more than one invocation (`--add-to`), one setting per process."
+            " Settings were run in more than one invocation (`--add-to`), one setting per process; wall s and "
+            "peak RSS: "
+            + "; ".join(f"{', '.join(f'`{r}`' for r in group)} on {cpu}" for cpu, group in _by_cpu(results).items())
+            + "."
             if args.add_to
             else ""
         )
@@ -241,7 +269,8 @@ def report(results: list[dict], args, ref: dict) -> str:
         f"down the east room, along the bottom corridor and up the room below c4, entering c4's exit door from "
         f"the south.  A policy that stays in c4's room (and may turn in the start room) reaches at most "
         f'{confined:.4f}, so every success above it needs that tour.  "Its objective\'s optimum" is the exact '
-        f"success of the best stationary policy for the setting's own discounted objective: at gamma "
+        f"success of the best stationary policy for the setting's own objective (model-based: the `optimal` "
+        f"trainer's); for the discounted ones: at gamma "
         f"{', '.join(inside) or '(none)'} a perfect learner stays in the room, at gamma {', '.join(outside) or '(none)'} "
         f"it would take the tour.\n"
     )

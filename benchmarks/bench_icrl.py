@@ -16,6 +16,7 @@ JAX compilation cache, right after its cold run.  Prints markdown tables; --json
     python benchmarks/bench_icrl.py                      # 10 seeds, vcrl's defaults (~4 min here)
     python benchmarks/bench_icrl.py --seeds 0 1          # two seeds
     python benchmarks/bench_icrl.py --quick              # smoke test: 2 seeds, small N_train / N_max
+    python benchmarks/bench_icrl.py --trainer model-based > benchmarks/results/icrl-model-based.md   # 10 seeds
     python benchmarks/bench_icrl.py --monolithic         # plus one monolithic baseline run (seconds to ~15 min)
     python benchmarks/bench_icrl.py --seeds 0 --keep benchmarks/results/labyrinth-seed0   # the README figure's records
     python benchmarks/bench_icrl.py --warm --monolithic --mono-seeds 0 1 2 3 4 --mono-max-steps 3000000 \
@@ -403,7 +404,7 @@ def main(argv: list[str] | None = None) -> int:
         help=f"smoke test: seeds 0 1 and small loop settings {QUICK_LOOP} (goals not assessed)",
     )
     ap.add_argument("--layout", default="labyrinth", help="layout name or file (default labyrinth)")
-    ap.add_argument("--trainer", choices=["ppo", "optimal"], help="default: the run's default (ppo)")
+    ap.add_argument("--trainer", choices=["ppo", "optimal", "model-based"], help="default: the run's default (ppo)")
     ap.add_argument("--config", help="a vcrl run --config file (replaces --quick's loop settings)")
     ap.add_argument("--no-report", action="store_true", help="pass --no-report (the default times the report too)")
     ap.add_argument("--monolithic", action="store_true", help="also run the monolithic PPO baseline (long)")

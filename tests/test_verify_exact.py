@@ -30,6 +30,7 @@ from vcrl.verify import (
     compose,
     composite_success,
     greedy_optimal_table,
+    greedy_stage_actions,
     induced_dtmc,
     optimal_q_values,
     optimal_subtask_success,
@@ -195,6 +196,27 @@ def expectimax(mdp, start, exit_set, horizon, avoid=frozenset()) -> float:
     return best((start,))
 
 
+def staged_success(mdp, stages, start, exit_set, horizon) -> float:
+    """Reach probability within `horizon` of the clocked policy that plays stages[k - 1][s] with k steps to go,
+    by enumerating its outcome tree."""
+
+    def value(s, left):
+        if mdp.absorbing[s]:
+            return 0.0
+        if s in exit_set:
+            return 1.0
+        if left == 0:
+            return 0.0
+        a = int(stages[left - 1][s])
+        return sum(
+            mdp.probs[s, a, k] * value(int(mdp.next_states[s, a, k]), left - 1)
+            for k in range(mdp.next_states.shape[2])
+            if mdp.probs[s, a, k] > 0
+        )
+
+    return value(start, horizon)
+
+
 def unrolled_composite(mdp, spec, hlm, meta, policies, depth):
     """(mass at the target, mass still running) after `depth` decisions, from path-enumerated runs.
 
@@ -316,10 +338,24 @@ def test_optimal_success_equals_history_expectimax(seed, horizon):
     for _ in range(5):  # no policy beats it
         sigma = subtask_success(mdp, random_policy(rng, mdp), states, exit_set, horizon)
         assert np.all(sigma.values <= best.values + 1e-12)
+    # avoid=A: the best of the policies that never enter A (avoid wins over exit)
+    avoid = {int(s) for s in rng.choice(states, size=int(rng.integers(1, 3)), replace=False)}
+    fenced = optimal_subtask_success(mdp, states, exit_set, horizon, avoid=avoid)
+    want = [expectimax(mdp, s, exit_set, horizon, frozenset(avoid)) for s in states]
+    np.testing.assert_allclose(fenced.values, want, rtol=0, atol=1e-12)
+    assert np.all(fenced.values <= best.values + 1e-12) and all(fenced.values[s] == 0.0 for s in avoid)
+    np.testing.assert_array_equal(optimal_subtask_success(mdp, states, exit_set, horizon, avoid=()).values, best.values)
     if horizon == 0:
         with pytest.raises(ValueError, match="horizon"):
             optimal_q_values(mdp, exit_set, horizon)
+        with pytest.raises(ValueError, match="horizon"):
+            greedy_stage_actions(mdp, exit_set, horizon)
         return
+    # the greedy action with k steps to go, every k: run by the clock, it attains sigma* (an optimal policy)
+    stages = greedy_stage_actions(mdp, exit_set, horizon)
+    assert stages.shape == (horizon, mdp.n_states)
+    clocked = [staged_success(mdp, stages, s, exit_set, horizon) for s in states]
+    np.testing.assert_allclose(clocked, oracle, rtol=0, atol=1e-12)
     # Q_T(s, a): one step, then the best any policy does with T - 1 steps left
     q = optimal_q_values(mdp, exit_set, horizon)
     want = np.array(
@@ -343,24 +379,7 @@ def test_optimal_success_equals_history_expectimax(seed, horizon):
     assert set(np.unique(table)) <= {0.0, 1.0} and np.all(table.sum(axis=1) == 1.0)
     chosen = table.argmax(axis=1)
     assert np.all(q[np.arange(len(q)), chosen] >= q.max(axis=1) - 1e-12)
-
-
-@settings(max_examples=60, deadline=None)
-@given(SEEDS, st.integers(0, 4))
-def test_constrained_optimum_equals_history_expectimax(seed, horizon):
-    """optimal_subtask_success(avoid=A) is the best of the policies that never enter A (avoid wins over exit)."""
-    rng = np.random.default_rng(seed)
-    mdp = random_mdp(rng, n_actions=int(rng.integers(1, 3)))
-    states = list(range(mdp.n_states))
-    exit_set = {int(s) for s in rng.choice(states, size=int(rng.integers(1, 3)), replace=False)}
-    avoid = {int(s) for s in rng.choice(states, size=int(rng.integers(1, 3)), replace=False)}
-    best = optimal_subtask_success(mdp, states, exit_set, horizon, avoid=avoid)
-    oracle = [expectimax(mdp, s, exit_set, horizon, frozenset(avoid)) for s in states]
-    np.testing.assert_allclose(best.values, oracle, rtol=0, atol=1e-12)
-    free = optimal_subtask_success(mdp, states, exit_set, horizon)
-    assert np.all(best.values <= free.values + 1e-12)
-    assert all(best.values[s] == 0.0 for s in avoid)
-    np.testing.assert_array_equal(optimal_subtask_success(mdp, states, exit_set, horizon, avoid=()).values, free.values)
+    np.testing.assert_array_equal(chosen, stages[-1])
 
 
 def test_subtask_conventions():

@@ -72,10 +72,14 @@ def _probability(text: str) -> float:
 
 
 def _trainer(text: str) -> str:
-    """An argparse type: ppo, optimal or sb3:ALGO (the algorithm itself is checked with the configuration)."""
-    if text in ("ppo", "optimal") or (text.startswith("sb3:") and len(text) > 4):
+    """An argparse type: ppo, optimal, model-based or sb3:ALGO (the algorithm itself is checked with the configuration)."""
+    from vcrl.runs import BUILTIN_TRAINERS
+
+    if text in BUILTIN_TRAINERS or (text.startswith("sb3:") and len(text) > 4):
         return text
-    raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose ppo, optimal or sb3:ALGO, e.g. sb3:PPO)")
+    raise argparse.ArgumentTypeError(
+        f"invalid choice: {text!r} (choose {', '.join(BUILTIN_TRAINERS)} or sb3:ALGO, e.g. sb3:PPO)"
+    )
 
 
 def print_json(obj, indent: int | None = 2) -> None:
@@ -554,14 +558,18 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--delta", type=_probability, metavar="D", help="allowed failure probability (default: the layout's)"
     )
-    run.add_argument("--config", metavar="FILE", help="YAML file with trainer, env, ppo and loop parameters")
+    run.add_argument(
+        "--config", metavar="FILE", help="YAML file with trainer, env, ppo, sb3, model_based and loop parameters"
+    )
     run.add_argument(
         "--trainer",
         type=_trainer,
         metavar="TRAINER",
-        help="ppo (default), optimal (the value-iteration oracle) or sb3:ALGO, a Stable-Baselines3 algorithm "
-        "(sb3:PPO, sb3:A2C, sb3:DQN; discrete actions on layouts, any SB3 action space on a system without a "
-        "model, whose default is sb3:PPO; settings in the config's sb3 section; extra vcrl[sb3])",
+        help="ppo (default), optimal (the value-iteration oracle), model-based (learns a layout's or model's "
+        "dynamics from episodes and plans on them; settings in the config's model_based section) or sb3:ALGO, a "
+        "Stable-Baselines3 algorithm (sb3:PPO, sb3:A2C, sb3:DQN; discrete actions on layouts, any SB3 action "
+        "space on a system without a model, whose default is sb3:PPO; settings in the config's sb3 section; "
+        "extra vcrl[sb3])",
     )
     run.add_argument(
         "--observation",

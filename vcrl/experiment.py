@@ -21,13 +21,14 @@ from vcrl.fields import check_keys, from_mapping
 from vcrl.icrl import ICRL, Capability, ICRLConfig, LoopState, summary
 from vcrl.icrl.executor import Executor
 from vcrl.rundir import RunDir, RunDirError, stamp
+from vcrl.runs import BUILTIN_TRAINERS
 
 
 class ConfigError(ValueError):
     """A configuration file or value is invalid."""
 
 
-CONFIG_SECTIONS = {"trainer", "env", "ppo", "loop", "sb3"}
+CONFIG_SECTIONS = {"trainer", "env", "ppo", "loop", "sb3", "model_based"}
 ENV_KEYS = {"observation", "pixels"}
 #: Built-in run names that stand for a layout plus settings (`vcrl run labyrinth-pixels`): the paper's
 #: Section 6.2, the labyrinth seen through egocentric images (vcrl.envs.pixels) with the Nature CNN.
@@ -46,8 +47,9 @@ def with_env(user: dict, observation: str | None = None, tile_size: int | None =
 
 
 def load_config(path: str | Path | None) -> dict:
-    """A user configuration: {trainer: ppo|optimal|sb3:ALGORITHM, env: {observation}, ppo: {PPOConfig fields},
-    sb3: {RL Zoo-style hyperparameters of the SB3 algorithm}, loop: {ICRLConfig fields}}."""
+    """A user configuration: {trainer: ppo|optimal|model-based|sb3:ALGORITHM, env: {observation}, ppo: {PPOConfig
+    fields}, sb3: {RL Zoo-style hyperparameters of the SB3 algorithm}, model_based: {ModelBasedConfig fields},
+    loop: {ICRLConfig fields}}."""
     if path is None:
         return {}
     try:
@@ -69,7 +71,7 @@ def load_config(path: str | Path | None) -> dict:
         check_keys(data, CONFIG_SECTIONS, "config sections")
     except ValueError as exc:
         raise ConfigError(f"{path}: {exc}") from None
-    for sec in ("env", "ppo", "loop", "sb3"):
+    for sec in ("env", "ppo", "loop", "sb3", "model_based"):
         if sec in data and data[sec] is not None and not isinstance(data[sec], dict):
             raise ConfigError(f"{path}: '{sec}' must be a mapping")
     return data
@@ -131,8 +133,10 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         if icrl.estimator != "rollouts":
             raise ConfigError(f"{system.source} has no model: estimator must be rollouts (exact needs a model)")
 
-    if trainer not in ("ppo", "optimal") and sb3_algorithm(trainer) is None:
-        raise ConfigError(f"unknown trainer '{trainer}': choose ppo, optimal or sb3:ALGORITHM (e.g. sb3:PPO)")
+    if trainer not in BUILTIN_TRAINERS and sb3_algorithm(trainer) is None:
+        raise ConfigError(
+            f"unknown trainer '{trainer}': choose {', '.join(BUILTIN_TRAINERS)} or sb3:ALGORITHM (e.g. sb3:PPO)"
+        )
     from vcrl.backends import OBSERVATIONS
 
     env = {"observation": "index", **user.get("env", {})}
@@ -175,7 +179,7 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         if description.get("kind") == "system" and not statistical:
             raise ConfigError(
                 f"trainer {trainer} runs on layouts and on systems without a model; a system with a model "
-                "trains with ppo or optimal"
+                "trains with ppo, optimal or model-based"
             )
         try:
             if statistical:
@@ -192,6 +196,23 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         raise ConfigError(
             f"the sb3 section sets Stable-Baselines3 hyperparameters: it needs trainer sb3:ALGORITHM, not {trainer}"
         )
+    model_based = None  # the model-based trainer's settings, every one written out
+    if trainer == "model-based":
+        if env["observation"] != "index":
+            raise ConfigError(
+                f"trainer model-based learns a table over the model's states: env observation must be index, "
+                f"not {env['observation']}"
+            )
+        from vcrl.backends.model_based import ModelBasedConfig
+
+        try:
+            model_based = asdict(ModelBasedConfig.from_dict(user.get("model_based")))
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"invalid model_based setting: {exc}") from None
+    elif user.get("model_based") is not None:
+        raise ConfigError(
+            f"the model_based section sets the model-based trainer: it needs trainer model-based, not {trainer}"
+        )
     extra_pkgs = ("stable-baselines3", "torch") if sb3 is not None else ()
     versions = _versions(
         ("numpy", "scipy", "jax", "jaxlib", "flax", "optax", "minigrid", "gymnasium", "pyscipopt", *extra_pkgs)
@@ -207,6 +228,7 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         "env": env,
         "ppo": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(ppo).items()},
         **({"sb3": sb3} if sb3 is not None else {}),
+        **({"model_based": model_based} if model_based is not None else {}),
         # every resolved value: the task's delta and the default budget are written out, not left null
         "loop": asdict(icrl)
         | {"delta": icrl.delta if icrl.delta is not None else default_delta, "budget": icrl.total_budget},
@@ -269,8 +291,9 @@ def _resolve_ball(layout: str, user: dict, seed: int | None, delta: float | None
             f"the continuous labyrinth trains with vcrl's JAX PPO on MuJoCo (trainer ppo), not {trainer}; "
             "benchmarks/bench_ball_paths.py measures the other training paths"
         )
-    if user.get("sb3") is not None:
-        raise ConfigError("the sb3 section needs an sb3 trainer; the continuous labyrinth trains with ppo")
+    if user.get("sb3") is not None or user.get("model_based") is not None:
+        section = "sb3" if user.get("sb3") is not None else "model_based"
+        raise ConfigError(f"the {section} section sets another trainer; the continuous labyrinth trains with ppo")
     env = {k: v for k, v in (user.get("env") or {}).items() if v is not None}
     observation = env.get("observation", "state")
     if observation not in ("state", "local") or set(env) - {"observation"}:
@@ -343,9 +366,17 @@ def build(config: dict):
                 raise ConfigError(f"{system.source} has no model: it trains with sb3:ALGORITHM")
             return GymBackend(system, algorithm, config.get("sb3")), ICRLConfig(**config["loop"])
         assert system.mdp is not None
-        return tabular_backend(system.mdp, system.spec, config["trainer"], ppo), ICRLConfig(**config["loop"])
+        backend = tabular_backend(system.mdp, system.spec, config["trainer"], ppo, config.get("model_based"))
+        return backend, ICRLConfig(**config["loop"])
     lay = layout_from_dict(yamlio.load(config["layout"]["text"]), source=config["layout"]["source"])
-    backend = LabyrinthBackend(lay, trainer=config["trainer"], ppo=ppo, sb3=config.get("sb3"), **config.get("env", {}))
+    backend = LabyrinthBackend(
+        lay,
+        trainer=config["trainer"],
+        ppo=ppo,
+        sb3=config.get("sb3"),
+        model_based=config.get("model_based"),
+        **config.get("env", {}),
+    )
     return backend, ICRLConfig(**config["loop"])
 
 

@@ -41,6 +41,7 @@ import yaml
 from vcrl import __version__, jsonio, yamlio
 from vcrl.atomic import write_atomic
 from vcrl.icrl.schedule import SCHEDULES
+from vcrl.runs import BUILTIN_TRAINERS
 
 #: The version of the run records' layout; bumped on any change a reader must know about.
 RUN_SCHEMA_VERSION = 2
@@ -390,10 +391,10 @@ _SUMMARY = _Fields(
 
 
 def _trainer_name(v: Any, where: str) -> None:
-    """ppo, optimal, or sb3:ALGORITHM (an SB3 class name)."""
+    """ppo, optimal, model-based, or sb3:ALGORITHM (an SB3 class name)."""
     name = v[4:] if isinstance(v, str) and v.startswith("sb3:") else None
-    if v not in ("ppo", "optimal") and not (name and name.isascii() and name.isidentifier()):
-        raise _Invalid(f'{where} must be "ppo", "optimal" or "sb3:ALGORITHM", got {_show(v)}')
+    if v not in BUILTIN_TRAINERS and not (name and name.isascii() and name.isidentifier()):
+        raise _Invalid(f'{where} must be "ppo", "optimal", "model-based" or "sb3:ALGORITHM", got {_show(v)}')
 
 
 _CONFIG = _Fields(
@@ -438,7 +439,10 @@ _CONFIG = _Fields(
             },
         ),
     },
-    {"sb3": _Mapping()},  # an sb3:ALGORITHM trainer's hyperparameters: checked where the run is rebuilt
+    {
+        "sb3": _Mapping(),  # an sb3:ALGORITHM trainer's hyperparameters: checked where the run is rebuilt
+        "model_based": _Mapping(),  # the model-based trainer's settings: checked where the run is rebuilt
+    },
 )
 
 

@@ -3,7 +3,7 @@
 This is the shell that wires a layout to the loop (`vcrl.icrl.backend`): it
 builds the layout's tabular model and its trainer (`vcrl.backends.trainers`:
 `ppo`, `optimal`, or `sb3:ALGORITHM` for any Stable-Baselines3 algorithm with
-a discrete-action policy); everything else, exact verification included, is
+a discrete-action policy; `vcrl.backends.model_based`: `model-based`); everything else, exact verification included, is
 `vcrl.backends.tabular.TabularBackend`'s, since the layout's model is known
 exactly.
 """
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from vcrl.backends.model_based import ModelBasedTrainer
 from vcrl.backends.tabular import TabularBackend
 from vcrl.backends.trainers import (
     OBSERVATIONS,
@@ -26,13 +27,15 @@ from vcrl.backends.trainers import (
 from vcrl.envs.layout import Layout, load_layout
 from vcrl.envs.tabular import tabular_model
 from vcrl.learn import TabularTrainer
+from vcrl.runs import BUILTIN_TRAINERS
 
-TRAINERS = ("ppo", "optimal")  # and sb3:ALGORITHM (SB3_PREFIX)
+TRAINERS = BUILTIN_TRAINERS  # and sb3:ALGORITHM (SB3_PREFIX)
 
 
 class LabyrinthBackend(TabularBackend):
-    """ICRL's view of a layout: trainer `ppo` (JAX PPO, default), `optimal` (value iteration oracle) or
-    `sb3:ALGORITHM` (Stable-Baselines3 on the MiniGrid env, hyperparameters `sb3` in RL Zoo's style).
+    """ICRL's view of a layout: trainer `ppo` (JAX PPO, default), `optimal` (value iteration oracle),
+    `model-based` (model-based RL, settings `model_based`) or `sb3:ALGORITHM` (Stable-Baselines3 on the
+    MiniGrid env, hyperparameters `sb3` in RL Zoo's style).
 
     Verification, sigma* bounds, rollouts and persistence are `TabularBackend`'s, on the layout's model."""
 
@@ -44,6 +47,7 @@ class LabyrinthBackend(TabularBackend):
         observation: str = "index",
         pixels: dict | None = None,
         sb3: dict | None = None,
+        model_based: dict | None = None,
     ):
         self.layout = load_layout(layout)
         algorithm = sb3_algorithm(trainer)
@@ -53,6 +57,12 @@ class LabyrinthBackend(TabularBackend):
             )
         if sb3 is not None and algorithm is None:
             raise ValueError(f"sb3 settings need an {SB3_PREFIX}ALGORITHM trainer, not {trainer!r}")
+        if model_based is not None and trainer != "model-based":
+            raise ValueError(f"model_based settings need trainer model-based, not {trainer!r}")
+        if trainer == "model-based" and observation != "index":
+            raise ValueError(
+                f"trainer model-based learns a table over the model's states: observation index, not {observation}"
+            )
         if observation not in OBSERVATIONS:
             raise ValueError(f"unknown observation '{observation}': choose one of {', '.join(OBSERVATIONS)}")
         ppo = dict(ppo or {})
@@ -68,7 +78,7 @@ class LabyrinthBackend(TabularBackend):
             pixel_config.check_cnn()
         elif pixels is not None:
             raise ValueError("pixels settings need observation 'pixels'")
-        if observation == "local" and trainer not in TRAINERS:
+        if observation == "local" and trainer not in ("ppo", "optimal"):
             raise ValueError(
                 f"observation local trains with trainer ppo or optimal (in each room's local model), not {trainer}"
             )
@@ -78,6 +88,8 @@ class LabyrinthBackend(TabularBackend):
         chosen: TabularTrainer
         if algorithm is not None:
             chosen = SB3LabyrinthTrainer(self.layout, mdp, spec, algorithm, sb3, observation)
+        elif trainer == "model-based":
+            chosen = ModelBasedTrainer(mdp, spec, model_based)
         elif trainer == "optimal" and observation == "local":
             chosen = LocalOracleTrainer(self.layout, mdp, spec)
         elif trainer == "optimal":
@@ -95,7 +107,13 @@ class LabyrinthBackend(TabularBackend):
         return self.trainer.local[name]
 
     def config(self) -> dict:
-        section = "sb3" if isinstance(self.trainer, SB3LabyrinthTrainer) else "ppo"
+        section = (
+            "sb3"
+            if isinstance(self.trainer, SB3LabyrinthTrainer)
+            else "model_based"
+            if isinstance(self.trainer, ModelBasedTrainer)
+            else "ppo"
+        )
         return {
             "trainer": self.trainer.name,
             "observation": self.observation,

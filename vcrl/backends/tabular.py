@@ -32,12 +32,13 @@ from vcrl.hlm.planning import MetaPolicy
 from vcrl.icrl.backend import Capability, CompositeRollouts
 from vcrl.learn import OnUpdate, TabularTrainer
 from vcrl.mdp import TabularMDP
+from vcrl.runs import BUILTIN_TRAINERS
 from vcrl.spec import Spec
 from vcrl.verify import optimal_subsystem_success
 from vcrl.verify.estimate import Estimate, estimate_from_counts, split_rollouts
 from vcrl.verify.montecarlo import simulate_composite, simulate_subtask
 
-TRAINERS = ("ppo", "optimal")
+TRAINERS = BUILTIN_TRAINERS
 
 
 class TabularPPOTrainer(JaxPPOTrainer):
@@ -80,14 +81,25 @@ class TabularPPOTrainer(JaxPPOTrainer):
 
 
 def tabular_backend(
-    mdp: TabularMDP, spec: Spec, trainer: str = "ppo", ppo: Mapping[str, Any] | None = None
+    mdp: TabularMDP,
+    spec: Spec,
+    trainer: str = "ppo",
+    ppo: Mapping[str, Any] | None = None,
+    model_based: Mapping[str, Any] | None = None,
 ) -> TabularBackend:
-    """A model's backend with trainer `ppo` (JAX PPO on the model's JAX env) or `optimal` (value iteration)."""
+    """A model's backend with trainer `ppo` (JAX PPO on the model's JAX env), `optimal` (value iteration) or
+    `model-based` (`vcrl.backends.model_based`, settings `model_based`)."""
     if trainer not in TRAINERS:
         raise ValueError(f"unknown trainer '{trainer}': choose one of {', '.join(TRAINERS)}")
-    chosen: TabularTrainer = (
-        OracleTrainer(mdp, spec) if trainer == "optimal" else TabularPPOTrainer(mdp, spec, ppo or {})
-    )
+    chosen: TabularTrainer
+    if trainer == "optimal":
+        chosen = OracleTrainer(mdp, spec)
+    elif trainer == "model-based":
+        from vcrl.backends.model_based import ModelBasedTrainer
+
+        chosen = ModelBasedTrainer(mdp, spec, model_based)
+    else:
+        chosen = TabularPPOTrainer(mdp, spec, ppo or {})
     return TabularBackend(mdp, spec, chosen)
 
 
@@ -161,7 +173,8 @@ class TabularBackend:
         return {"trainer": self.trainer.name, "kind": self.trainer.kind}
 
     def config(self) -> dict:
-        return {"trainer": self.trainer.name, "ppo": self.trainer.config(), "policy": self.policy}
+        section = "model_based" if self.trainer.name == "model-based" else "ppo"
+        return {"trainer": self.trainer.name, section: self.trainer.config(), "policy": self.policy}
 
 
 def _listed(states) -> list:

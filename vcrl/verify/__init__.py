@@ -29,6 +29,7 @@ from vcrl.verify.estimate import (
 from vcrl.verify.montecarlo import simulate_composite, simulate_subtask
 from vcrl.verify.optimal import (
     greedy_optimal_table,
+    greedy_stage_actions,
     optimal_q_values,
     optimal_subsystem_success,
     optimal_subtask_success,
@@ -53,6 +54,7 @@ __all__ = [
     "composite_success",
     "estimate_from_counts",
     "greedy_optimal_table",
+    "greedy_stage_actions",
     "induced_dtmc",
     "optimal_q_values",
     "optimal_subsystem_success",

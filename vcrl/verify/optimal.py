@@ -1,9 +1,11 @@
 """sigma*_c: the best reach probability within T_c steps that any policy attains, by value iteration.
 
-One finite-horizon value iteration serves three uses: `optimal_subtask_success`
+One finite-horizon value iteration serves four uses: `optimal_subtask_success`
 (sigma*_c, a hard cap on p_c that no training can beat), `optimal_q_values`
-(the Q-values with T steps to go) and `greedy_optimal_table` (the `optimal`
-trainer's deterministic stationary policy). The recursion, with exit and
+(the Q-values with T steps to go), `greedy_stage_actions` (the greedy action
+with k steps to go, every k: an optimal policy that reads the clock) and
+`greedy_optimal_table` (its last row: the `optimal` trainer's deterministic
+stationary policy). The recursion, with exit and
 lava states held fixed (lava wins, as everywhere in this package):
 
     V_0 = 1_F,  Q_k(s, a) = sum_s' P(s, a, s') V_{k-1}(s'),  V_k = max_a Q_k off F and lava.
@@ -53,14 +55,22 @@ def _backup(mdp: TabularMDP, value: np.ndarray) -> np.ndarray:
     return (_step_matrix(mdp) @ value).reshape(mdp.n_states, mdp.n_actions)
 
 
-def _optimal_values(mdp: TabularMDP, exit_mask: np.ndarray, steps: int, avoid: np.ndarray | None = None) -> np.ndarray:
-    """V_steps of the recursion above (exit_mask already excludes lava); `avoid` states are held at 0."""
+def _value_stages(mdp: TabularMDP, exit_mask: np.ndarray, steps: int, avoid: np.ndarray | None = None):
+    """V_0, V_1, ..., V_steps of the recursion above (exit_mask already excludes lava); `avoid` states stay at 0."""
     free = ~exit_mask & ~mdp.absorbing
     if avoid is not None:
         exit_mask, free = exit_mask & ~avoid, free & ~avoid
     value = exit_mask.astype(float)
+    yield value
     for _ in range(steps):
         value = np.where(free, _backup(mdp, value).max(axis=1), value)
+        yield value
+
+
+def _optimal_values(mdp: TabularMDP, exit_mask: np.ndarray, steps: int, avoid: np.ndarray | None = None) -> np.ndarray:
+    """V_steps of the recursion above."""
+    for value in _value_stages(mdp, exit_mask, steps, avoid):
+        pass
     return value
 
 
@@ -76,21 +86,35 @@ def optimal_q_values(mdp: TabularMDP, exit_states: Collection[State], horizon: i
     return _backup(mdp, _optimal_values(mdp, _exit_mask(mdp, exit_states), horizon - 1))
 
 
-def greedy_optimal_table(mdp: TabularMDP, exit_states: Collection[State], horizon: int) -> np.ndarray:
-    """The deterministic stationary policy greedy in Q_T, as an (S, A) 0/1 table.
+def greedy_stage_actions(mdp: TabularMDP, exit_states: Collection[State], horizon: int) -> np.ndarray:
+    """Row k - 1: for every state, the action greedy in Q_k (k steps to go), k = 1..horizon; shape (T, S), int64.
 
-    Many actions tie at success ~1 with T steps to go; among those within 1e-12
-    of the best, the one best for discounted reachability (`reach_q_values`,
-    discount 0.99, 4 T iterations) wins, else a tied policy may turn on the
-    spot forever; remaining ties go to the lowest action index. sigma*_c needs
-    a policy that depends on the steps left, so this table can fall short of it
-    (labyrinth c4: 0.9755 against 0.9877).
+    Executing row T - t - 1 at step t is an optimal policy, which attains
+    sigma*_c.  Many actions tie at success ~1 with k steps to go; among those
+    within 1e-12 of the best, the one best for discounted reachability
+    (`reach_q_values`, discount 0.99, 4 T iterations) wins, else a tied policy
+    may turn on the spot forever; remaining ties go to the lowest action index.
     """
-    q = optimal_q_values(mdp, exit_states, horizon)
+    horizon = _check_horizon(horizon)
+    if horizon < 1:
+        raise ValueError("greedy actions need a horizon of at least 1")
     fast = reach_q_values(mdp, exit_states, discount=0.99, iterations=4 * horizon)
-    score = np.where(q >= q.max(axis=1, keepdims=True) - _TIE, fast, -np.inf)
-    table = np.zeros_like(q)
-    table[np.arange(len(q)), score.argmax(axis=1)] = 1.0
+    out = np.empty((horizon, mdp.n_states), np.int64)
+    for k, value in enumerate(_value_stages(mdp, _exit_mask(mdp, exit_states), horizon - 1)):
+        q = _backup(mdp, value)
+        out[k] = np.where(q >= q.max(axis=1, keepdims=True) - _TIE, fast, -np.inf).argmax(axis=1)
+    return out
+
+
+def greedy_optimal_table(mdp: TabularMDP, exit_states: Collection[State], horizon: int) -> np.ndarray:
+    """The deterministic stationary policy greedy in Q_T (`greedy_stage_actions`' last row), as an (S, A) 0/1 table.
+
+    sigma*_c needs a policy that depends on the steps left, so this table can
+    fall short of it (labyrinth c4: 0.9755 against 0.9877).
+    """
+    actions = greedy_stage_actions(mdp, exit_states, horizon)[-1]
+    table = np.zeros((mdp.n_states, mdp.n_actions))
+    table[np.arange(mdp.n_states), actions] = 1.0
     return table
 
 
