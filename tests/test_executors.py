@@ -24,7 +24,15 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from test_cli_run import assert_one_line_error
-from test_icrl_common import REPO, assert_same_run, cli_env, main_inprocess, read_iterations, vcrl_cmd
+from test_icrl_common import (
+    REPO,
+    assert_same_run,
+    cli_env,
+    main_inprocess,
+    read_iterations,
+    record_tolerance,
+    vcrl_cmd,
+)
 
 from vcrl import experiment
 from vcrl.executors import ExecutorError
@@ -86,7 +94,7 @@ def test_batch_one_is_the_sequential_loop_of_the_committed_record(tmp_path):
     keys = ("iteration", "trained", "steps_trained", "total_steps", "planned_route", "route", "caps")
     assert [{k: r[k] for k in keys} for r in got] == [{k: r[k] for k in keys} for r in want]
     for a, b in zip(got, want, strict=True):
-        assert a["guaranteed_success"] == pytest.approx(b["guaranteed_success"], abs=1e-9)
+        assert a["guaranteed_success"] == pytest.approx(b["guaranteed_success"], abs=record_tolerance(1e-9))
         assert "batch" not in a
     assert json.loads((out / "summary.json").read_text())["status"] == "satisfied"
 

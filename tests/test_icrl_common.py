@@ -37,6 +37,29 @@ ROUTES = {
 TIME_KEYS = {"wall_time_s", "train_steps_per_s", "elapsed_s", "created"}
 TOL = 1e-9
 
+#: the CPU model that wrote the committed seed-0 records (benchmarks/results/labyrinth-seed0*, headers of
+#: icrl-10-seeds.md and schedule.md)
+RECORD_CPU = "AMD EPYC"
+
+
+def cpu_model() -> str:
+    """This machine's CPU model name, from /proc/cpuinfo ("" if unknown)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
+def record_tolerance(strict: float) -> float:
+    """How closely a guaranteed success reproduces a committed PPO record: `strict` on the CPU model that wrote
+    it; 1e-3 on another.  There XLA's CPU code (another vector instruction set) rounds PPO's float32 updates
+    differently, so the same trainings, steps and routes end in tables whose exact success differs slightly
+    (2.2e-5 at most on seed 0, Intel Xeon @ 2.60GHz against the AMD EPYC records)."""
+    return strict if cpu_model().startswith(RECORD_CPU) else 1e-3
+
 
 # ---------------------------------------------------------------- running vcrl
 

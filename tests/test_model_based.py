@@ -15,6 +15,7 @@ import pytest
 import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_cli_run import assert_one_line_error
 from test_icrl_common import main_inprocess
 
 from vcrl.backends import LabyrinthBackend
@@ -166,6 +167,6 @@ def test_cli_rejects_bad_settings(tmp_path, config, args, match):
     cfg = tmp_path / "c.yaml"
     cfg.write_text(config)
     out = tmp_path / "run"
-    rc, _, err = main_inprocess("run", TWO_ROOMS, *args, "--config", cfg, "--out", out, "--no-report")
-    assert rc == 2 and match in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    rc, stdout, err = main_inprocess("run", TWO_ROOMS, *args, "--config", cfg, "--out", out, "--no-report")
+    assert_one_line_error(rc, stdout, err, match)
     assert not out.exists()

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from test_cli_run import assert_one_line_error
-from test_icrl_common import main_inprocess
+from test_icrl_common import main_inprocess, record_tolerance
 
 from vcrl.backends import LabyrinthBackend
 from vcrl.icrl import ICRL, ICRLConfig, planning_spec
@@ -115,7 +115,7 @@ def test_schedule_paper_reproduces_the_committed_algorithm_1_run(tmp_path):
     assert [{k: r[k] for k in keys} for r in got] == [{k: r[k] for k in keys} for r in want]
     assert all(r["caps"] == "hard" for r in got)
     for a, b in zip(got, want, strict=True):
-        assert a["guaranteed_success"] == pytest.approx(b["guaranteed_success"], abs=1e-12)
+        assert a["guaranteed_success"] == pytest.approx(b["guaranteed_success"], abs=record_tolerance(1e-12))
     assert json.loads((out / "summary.json").read_text())["status"] == "satisfied"
 
 

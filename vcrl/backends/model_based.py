@@ -21,8 +21,9 @@ extra states, and plans on it with vcrl's finite-horizon value iteration
 Why it matters on the labyrinth: its objective is the reach probability
 within T_c itself, not a discounted return, so once it has seen the tour
 through other rooms that c4's sigma* needs (`benchmarks/bench_c4.py`), it
-plans it.  The environment's probabilities are read only by
-`TabularEpisodes`, the simulator the learner samples.
+plans it.  The learner reads the environment's probabilities only through
+`TabularEpisodes`, the simulator it samples; `rollouts` (estimation) runs the
+certified table in the model, as every tabular trainer's do.
 """
 
 from __future__ import annotations
