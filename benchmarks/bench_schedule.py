@@ -9,12 +9,15 @@ exact estimator), JAX's compilation cache off.  A variant is a schedule, or
 steps (the issue's goal on the labyrinth: median <= 400k, max <= 600k),
 median estimation steps and environment interactions (their sum), median wall
 time of the whole process and peak RSS, and the final routes.  The suite
-layouts are examples/suite/*.yaml.
+layouts are examples/suite/*.yaml.  `--trainer model-based` runs every variant
+with vcrl's model-based trainer instead of JAX PPO.
 
     python benchmarks/bench_schedule.py                                   # labyrinth, seeds 0-9, every schedule
     python benchmarks/bench_schedule.py --seeds 0 1 --variants paper adaptive paper:every
     python benchmarks/bench_schedule.py --layouts examples/suite/*.yaml --variants paper adaptive optimism
     python benchmarks/bench_schedule.py --md benchmarks/results/schedule.md
+    python benchmarks/bench_schedule.py --trainer model-based --layouts labyrinth examples/suite/*.yaml \
+        --variants paper adaptive --md benchmarks/results/schedule-model-based.md
 """
 
 from __future__ import annotations
@@ -48,14 +51,14 @@ def variant(text: str) -> str:
     return text
 
 
-def run_one(layout: str, name: str, seed: int, out: Path, timeout: float | None) -> dict:
+def run_one(layout: str, name: str, seed: int, out: Path, timeout: float | None, trainer: str | None = None) -> dict:
     schedule, _, checks = name.partition(":")
     tag = f"{Path(layout).stem}-{name.replace(':', '-')}"
     cfg = out / f"{tag}.yaml"
     cfg.write_text(yaml.safe_dump({"loop": {"schedule": schedule} | ({"rollout_checks": checks} if checks else {})}))
     run = out / f"{tag}-seed{seed}"
     cmd = [sys.executable, "-m", "vcrl.cli", "run", layout, "--config", str(cfg), "--seed", str(seed)]
-    cmd += ["--out", str(run), "--json", "--no-report"]
+    cmd += ["--out", str(run), "--json", "--no-report"] + (["--trainer", trainer] if trainer else [])
     rc, wall, rss = run_child(cmd, out / f"{tag}-{seed}.json", out / f"{tag}-{seed}.log", child_env(), timeout)
     row = {"layout": layout, "schedule": name, "seed": seed, "exit": rc, "wall_s": wall, "peak_rss_mib": rss}
     if rc != 0:
@@ -153,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variants", nargs="+", type=variant, default=list(SCHEDULES), help="SCHEDULE[:CHECKS] ...")
     ap.add_argument("--out", help="directory for the runs (default: a new temporary one, kept)")
     ap.add_argument("--timeout", type=float, help="seconds per run before it is killed (default: none)")
+    ap.add_argument("--trainer", choices=["ppo", "model-based"], help="default: the run's default (ppo)")
     ap.add_argument("--md", metavar="FILE", help="also write the markdown report to FILE")
     ap.add_argument("--json", metavar="FILE", help="write the raw rows as JSON")
     args = ap.parse_args(argv)
@@ -162,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     for layout in args.layouts:
         for seed in args.seeds:
             for name in args.variants:
-                row = run_one(layout, name, seed, out, args.timeout)
+                row = run_one(layout, name, seed, out, args.timeout, args.trainer)
                 rows.append(row)
                 print(
                     f"{layout} seed {seed} {name}: {row['status']}, {row.get('training_steps', 0):,} steps, "
@@ -174,12 +178,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.variants != list(SCHEDULES):
         command += f" --variants {' '.join(args.variants)}"
+    if args.trainer:
+        command = command.replace("bench_schedule.py", f"bench_schedule.py --trainer {args.trainer}", 1)
+    learner = "vcrl's model-based trainer" if args.trainer == "model-based" else "JAX PPO"
     text = (
         f"# Training schedules on {', '.join(Path(x).stem for x in args.layouts)}\n\n"
         f"`{command}` (one `vcrl run` process per layout, seed and variant, seeds "
-        f"{', '.join(map(str, args.seeds))}; the paper's loop settings otherwise: JAX PPO, N_train 50k, N_max "
+        f"{', '.join(map(str, args.seeds))}; the paper's loop settings otherwise: {learner}, N_train 50k, N_max "
         f"500k, exact estimator; compilation cache off), {time.strftime('%Y-%m-%d')}, on {cpu_model()} "
-        f"({os.cpu_count()} cores, no GPU), vcrl {git_rev()}. Training steps are PPO environment steps; estimation "
+        f"({os.cpu_count()} cores, no GPU), vcrl {git_rev()}. Training steps are the learner's environment steps; estimation "
         "steps are the environment steps of rollouts (estimates and the composite checks); a variant "
         "`SCHEDULE:every` draws the paper's rollouts (`loop.rollout_checks: every`), the others vcrl's default "
         "(`changes`).\n\n"
