@@ -155,6 +155,17 @@ def test_cli_run_certifies_and_records(tmp_path):
     assert "model_based:" in config and "batch: 128" in config and "penalty: 0.03" in config
 
 
+def test_cli_run_on_a_system_with_a_model(tmp_path):
+    """On a third-party environment with a model (Gymnasium's FrozenLake): the same trainer, certified exactly."""
+    out = tmp_path / "run"
+    lake = Path(__file__).resolve().parent.parent / "examples" / "frozenlake.yaml"
+    rc, stdout, err = main_inprocess("run", lake, "--trainer", "model-based", "--out", out, "--json", "--no-report")
+    assert rc == 0, err
+    summary = json.loads(stdout)
+    assert summary["status"] == "satisfied" and summary["policy"]["trainer"] == "model-based"
+    assert summary["exact_success"] >= summary["guaranteed_success"] >= 0.95
+
+
 @pytest.mark.parametrize(
     ("config", "args", "match"),
     [

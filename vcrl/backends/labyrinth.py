@@ -3,7 +3,8 @@
 This is the shell that wires a layout to the loop (`vcrl.icrl.backend`): it
 builds the layout's tabular model and its trainer (`vcrl.backends.trainers`:
 `ppo`, `optimal`, or `sb3:ALGORITHM` for any Stable-Baselines3 algorithm with
-a discrete-action policy; `vcrl.backends.model_based`: `model-based`); everything else, exact verification included, is
+a discrete-action policy; `vcrl.backends.model_based`: `model-based`);
+everything else, exact verification included, is
 `vcrl.backends.tabular.TabularBackend`'s, since the layout's model is known
 exactly.
 """
