@@ -342,9 +342,10 @@ def report(rows: list[dict], mono: list[dict], args, quick: bool) -> str:
                 )
             )
 
-    if quick or args.trainer == "optimal" or args.config or args.layout != "labyrinth":
+    if quick or args.trainer in ("optimal", "model-based") or args.config or args.layout != "labyrinth":
         parts.append(
-            "Goals not assessed: these are not the paper's settings (--quick, --trainer optimal, --config or another layout)."
+            "Goals not assessed: these are not the paper's settings (--quick, --trainer optimal or model-based, "
+            "--config or another layout)."
         )
     elif ok:
         honest = all(r["status"] == "satisfied" or (r["status"] == "infeasible" and r["reason"]) for r in rows)

@@ -44,13 +44,14 @@ RECORD_CPU = "AMD EPYC"
 
 def record_tolerance(strict: float) -> float:
     """How closely a guaranteed success reproduces a committed PPO record: `strict` on the CPU model that wrote
-    it; 1e-3 on another.  There XLA's CPU code (another vector instruction set) rounds PPO's float32 updates
+    it; 1e-4 on another.  There XLA's CPU code (another vector instruction set) rounds PPO's float32 updates
     differently, so the same trainings, steps and routes end in tables whose exact success differs slightly
     (2.2e-5 at most on seed 0, Intel Xeon @ 2.60GHz against the AMD EPYC records)."""
-    sys.path.insert(0, str(REPO / "benchmarks"))
+    if str(REPO / "benchmarks") not in sys.path:
+        sys.path.insert(0, str(REPO / "benchmarks"))
     from common import cpu_model  # the name the benchmark headers give the machine
 
-    return strict if cpu_model().startswith(RECORD_CPU) else 1e-3
+    return strict if cpu_model() == RECORD_CPU else 1e-4
 
 
 # ---------------------------------------------------------------- running vcrl

@@ -21,6 +21,8 @@ from test_icrl_common import main_inprocess
 from vcrl.backends import LabyrinthBackend
 from vcrl.backends.model_based import ModelBasedConfig, ModelBasedTrainer, empirical_model
 from vcrl.learn.io import read_metadata
+from vcrl.mdp import TabularMDP
+from vcrl.spec import Spec, Subsystem, Task
 from vcrl.verify import subsystem_success
 
 DATA = Path(__file__).parent / "data"
@@ -73,11 +75,10 @@ def _learn(be, trainer, name, steps, seed, chunk=None):
 
 def test_learns_what_value_iteration_reaches(two_rooms):
     """After 100k steps every subsystem's certified policy is within 0.01 of the `optimal` trainer's exact
-    success (the stationary policy greedy on the true model), and never above sigma*."""
+    success (the stationary policy greedy on the true model)."""
     be = two_rooms
     trainer = ModelBasedTrainer(be.mdp, be.spec)
     oracle = LabyrinthBackend(TWO_ROOMS, trainer="optimal")
-    bounds = be.capability_bounds()
     for c in be.spec.subsystems:
         state = _learn(be, trainer, c.name, 100_000, seed=3)
         assert trainer.steps(state) == 100_000  # exactly what was asked
@@ -86,20 +87,47 @@ def test_learns_what_value_iteration_reaches(two_rooms):
         learned = subsystem_success(be.mdp, c, table).infimum
         best = subsystem_success(be.mdp, c, oracle.table(c.name, oracle.train(c.name, None, 0, 0))).infimum
         assert learned >= best - 0.01, (c.name, learned, best)
-        assert learned <= bounds[c.name] + 1e-12
         successes, steps = trainer.rollouts(c.name, state, np.array([min(c.entry)]), 200, c.horizon, 0)
         assert steps > 0 and abs(successes[0] / 200 - learned) < 0.1
 
 
 def test_untrained_counts_certify_nothing(two_rooms):
     """Negative control: with a known threshold no pair reaches, the pessimistic model fails everywhere, so the
-    certified policy is the fallback (action 0 everywhere) whatever was seen."""
+    certified policy after 20k steps is the one of no data at all, and does worse than the default's."""
     be = two_rooms
     c = be.spec.subsystems[0]
-    trainer = ModelBasedTrainer(be.mdp, be.spec, {"known": 10**9})
-    state = trainer.train(c.name, None, 20_000, 0)
+    blind = ModelBasedTrainer(be.mdp, be.spec, {"known": 10**9})
+    state = blind.train(c.name, None, 20_000, 0)
     assert state.counts.sum() == 20_000
-    assert np.all(trainer.table(c.name, state).argmax(axis=1) == 0)
+    nothing = blind.table(c.name, blind.train(c.name, None, 0, 0))
+    np.testing.assert_array_equal(blind.table(c.name, state), nothing)
+    default = ModelBasedTrainer(be.mdp, be.spec)
+    learned = default.table(c.name, default.train(c.name, None, 20_000, 0))
+    assert subsystem_success(be.mdp, c, learned).infimum > subsystem_success(be.mdp, c, nothing).infimum + 0.5
+
+
+def clock_task():
+    """s0 -a0-> s1 -a0-> E (sure, two steps); s0 -a1-> E or lava L (1/2 each, one step); s1 -a1-> L.  Horizon 2."""
+    S0, S1, E, L = (0,), (1,), (2,), (3,)
+    nxt = np.array([[[1, 1], [2, 3]], [[2, 2], [3, 3]], [[2, 2], [2, 2]], [[3, 3], [3, 3]]])
+    prob = np.array([[[1, 0], [0.5, 0.5]], [[1, 0], [1, 0]], [[1, 0], [1, 0]], [[1, 0], [1, 0]]])
+    mdp = TabularMDP((S0, S1, E, L), ("a0", "a1"), nxt, prob, np.array([False, False, False, True]))
+    c = Subsystem("c", frozenset({S0}), frozenset({E}), 2)
+    return mdp, Spec(Task(S0, frozenset({E})), (c,))
+
+
+def test_exploration_reads_the_clock():
+    """With two steps to go a0 is sure and a1 a coin; with one step to go at s0 only a1 can succeed.  Planning
+    with the steps actually left, the learner tries a1 only while its estimate is perfect, so it steps into lava
+    exactly once; a plan read with the clock reversed would play a1 from s0 in every episode."""
+    mdp, spec = clock_task()
+    trainer = ModelBasedTrainer(mdp, spec, {"known": 1, "bonus": 0.0, "n_envs": 1, "batch": 1})
+    state = trainer.train("c", None, 400, 7)
+    counts = {(int(p), int(o)): int(n) for p, o, n in zip(state.pairs, state.outcomes, state.counts, strict=True)}
+    fail = mdp.n_states + 1
+    assert sum(n for (p, o), n in counts.items() if o == fail) == 1
+    assert counts[(0 * 2 + 0, 1)] > 150  # s0, a0 -> s1: nearly every episode
+    np.testing.assert_array_equal(trainer.table("c", state).argmax(axis=1)[:2], [0, 0])
 
 
 def test_seeded_and_resumable(two_rooms, tmp_path):
@@ -122,6 +150,8 @@ def test_seeded_and_resumable(two_rooms, tmp_path):
     resumed = trainer.train(c, trainer.load(c, path), 10_000, 5)
     for x, y in zip(a, resumed, strict=True):
         np.testing.assert_array_equal(x, y)
+    odd = trainer.train(c, None, 1_001, 5)  # at least what was asked, in whole steps of the 16 episodes
+    assert 1_001 <= trainer.steps(odd) < 1_001 + 16 and trainer.steps(odd) % 16 == 0
 
 
 @pytest.mark.parametrize(

@@ -285,7 +285,7 @@ def test_resume_continues_an_sb3_run(tmp_path, monkeypatch):
 def test_dqn_certifies_its_greedy_policy(dqn_run):
     from stable_baselines3 import DQN
 
-    from vcrl.runs import POLICY_KINDS
+    from vcrl.trainer_names import POLICY_KINDS
 
     out, s = dqn_run
     assert s["status"] == "budget_exhausted" and s["total_steps"] == 2000
@@ -308,7 +308,7 @@ def test_dqn_certifies_its_greedy_policy(dqn_run):
 def test_policy_kinds_agree_with_the_trainers():
     from vcrl.backends.trainers import SB3LabyrinthTrainer
     from vcrl.envs.tabular import tabular_model
-    from vcrl.runs import POLICY_KINDS
+    from vcrl.trainer_names import POLICY_KINDS
 
     mdp = tabular_model(LAYOUT)
     for algorithm, kind in {"PPO": "sampling", "A2C": "sampling", "DQN": "greedy"}.items():

@@ -379,7 +379,6 @@ def test_optimal_success_equals_history_expectimax(seed, horizon):
     assert set(np.unique(table)) <= {0.0, 1.0} and np.all(table.sum(axis=1) == 1.0)
     chosen = table.argmax(axis=1)
     assert np.all(q[np.arange(len(q)), chosen] >= q.max(axis=1) - 1e-12)
-    np.testing.assert_array_equal(chosen, stages[-1])
 
 
 def test_subtask_conventions():

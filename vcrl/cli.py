@@ -73,7 +73,7 @@ def _probability(text: str) -> float:
 
 def _trainer(text: str) -> str:
     """An argparse type: ppo, optimal, model-based or sb3:ALGO (the algorithm itself is checked with the configuration)."""
-    from vcrl.runs import BUILTIN_TRAINERS
+    from vcrl.trainer_names import BUILTIN_TRAINERS
 
     if text in BUILTIN_TRAINERS or (text.startswith("sb3:") and len(text) > 4):
         return text

@@ -21,7 +21,7 @@ from vcrl.fields import check_keys, from_mapping
 from vcrl.icrl import ICRL, Capability, ICRLConfig, LoopState, summary
 from vcrl.icrl.executor import Executor
 from vcrl.rundir import RunDir, RunDirError, stamp
-from vcrl.runs import BUILTIN_TRAINERS
+from vcrl.trainer_names import BUILTIN_TRAINERS
 
 
 class ConfigError(ValueError):

@@ -41,7 +41,7 @@ import yaml
 from vcrl import __version__, jsonio, yamlio
 from vcrl.atomic import write_atomic
 from vcrl.icrl.schedule import SCHEDULES
-from vcrl.runs import BUILTIN_TRAINERS
+from vcrl.trainer_names import BUILTIN_TRAINERS
 
 #: The version of the run records' layout; bumped on any change a reader must know about.
 RUN_SCHEMA_VERSION = 2

@@ -19,26 +19,6 @@ import numpy as np
 
 from vcrl.spec import State
 
-#: the trainers vcrl names itself (beside sb3:ALGORITHM): JAX PPO, the value-iteration oracle, and model-based RL
-#: on a tabular model (`vcrl.backends.model_based`)
-BUILTIN_TRAINERS = ("ppo", "optimal", "model-based")
-
-#: how each trainer's certified policy acts: what `Policy.__call__` does (summary.json's policy.kind says the
-#: same).  SB3: actor-critic algorithms certify their sampling distribution, value methods (DQN, QR-DQN) the
-#: greedy argmax-Q policy (`vcrl.learn.sb3.policy_kind`); an sb3 trainer not listed here samples.
-POLICY_KINDS = {
-    "ppo": "sampling",
-    "optimal": "greedy",
-    "model-based": "greedy",
-    "sb3:PPO": "sampling",
-    "sb3:A2C": "sampling",
-    "sb3:DQN": "greedy",
-    "sb3:QRDQN": "greedy",  # sb3_contrib
-    "sb3:TRPO": "sampling",  # sb3_contrib
-    "sb3:MaskablePPO": "sampling",  # sb3_contrib
-    "sb3:ARS": "greedy",  # sb3_contrib: the argmax of a linear or MLP policy
-}
-
 
 @dataclass(frozen=True)
 class Policy:
@@ -50,7 +30,7 @@ class Policy:
     """
 
     subsystem: str
-    kind: str  # "sampling" or "greedy" (POLICY_KINDS)
+    kind: str  # "sampling" or "greedy" (vcrl.trainer_names.POLICY_KINDS)
     trained: bool  # False: the loop's untrained policy, uniform over actions
     steps: int
     table: np.ndarray  # (S, A) action probabilities over `states`

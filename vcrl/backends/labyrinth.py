@@ -28,7 +28,7 @@ from vcrl.backends.trainers import (
 from vcrl.envs.layout import Layout, load_layout
 from vcrl.envs.tabular import tabular_model
 from vcrl.learn import TabularTrainer
-from vcrl.runs import BUILTIN_TRAINERS
+from vcrl.trainer_names import BUILTIN_TRAINERS
 
 TRAINERS = BUILTIN_TRAINERS  # and sb3:ALGORITHM (SB3_PREFIX)
 

@@ -43,6 +43,8 @@ from vcrl.spec import Spec
 from vcrl.verify import greedy_optimal_table, greedy_stage_actions, simulate_subtask
 from vcrl.verify.sampling import sample_categorical
 
+_U64 = 2**64 - 1  # a negative seed seeds the stream by its two's complement, as NumPy takes no negative entropy
+
 
 @dataclass(frozen=True)
 class ModelBasedConfig:
@@ -193,11 +195,11 @@ class ModelBasedTrainer:
         S, A = self.mdp.n_states, self.mdp.n_actions
         if state is None:
             empty = np.zeros(0, np.int64)
-            rng = np.random.default_rng([int(seed), 0])
+            rng = np.random.default_rng([int(seed) & _U64, 0])
             start = env.reset(rng, cfg.n_envs).astype(np.int64)
             zero = np.zeros(cfg.n_envs, np.int64)
             state = ModelState(empty, empty, empty, start, zero, np.array(seed, np.int64), np.array(0, np.int64))
-        rng = np.random.default_rng([int(state.seed), int(state.steps) + 1])
+        rng = np.random.default_rng([int(state.seed) & _U64, int(state.steps) + 1])
         counts = self._counts(state)
         s, clock, steps = state.state.copy(), state.clock.copy(), int(state.steps)
         target = steps + int(n_steps)

@@ -32,8 +32,8 @@ from vcrl.hlm.planning import MetaPolicy
 from vcrl.icrl.backend import Capability, CompositeRollouts
 from vcrl.learn import OnUpdate, TabularTrainer
 from vcrl.mdp import TabularMDP
-from vcrl.runs import BUILTIN_TRAINERS
 from vcrl.spec import Spec
+from vcrl.trainer_names import BUILTIN_TRAINERS
 from vcrl.verify import optimal_subsystem_success
 from vcrl.verify.estimate import Estimate, estimate_from_counts, split_rollouts
 from vcrl.verify.montecarlo import simulate_composite, simulate_subtask
@@ -91,6 +91,8 @@ def tabular_backend(
     `model-based` (`vcrl.backends.model_based`, settings `model_based`)."""
     if trainer not in TRAINERS:
         raise ValueError(f"unknown trainer '{trainer}': choose one of {', '.join(TRAINERS)}")
+    if model_based is not None and trainer != "model-based":
+        raise ValueError(f"model_based settings need trainer model-based, not {trainer!r}")
     chosen: TabularTrainer
     if trainer == "optimal":
         chosen = OracleTrainer(mdp, spec)

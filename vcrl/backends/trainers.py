@@ -13,7 +13,7 @@ finite-horizon value iteration of the tabular model (`vcrl.verify`).
 `SB3LabyrinthTrainer` (`--trainer sb3:PPO`, `sb3:A2C`, `sb3:DQN`, ...) trains
 with `vcrl.learn.sb3` on `vcrl.envs.minigrid_env.LabyrinthEnv`.
 
-Every trainer names the policy it certifies (`kind`, as `vcrl.runs.POLICY_KINDS`):
+Every trainer names the policy it certifies (`kind`, as `vcrl.trainer_names.POLICY_KINDS`):
 "sampling" (the table is the distribution actions are drawn from) or
 "greedy" (one-hot rows), and the suffix of its policy files (`policy_suffix`).
 """
