@@ -166,6 +166,7 @@ class ModelBasedTrainer:
     def __init__(self, mdp: TabularMDP, spec: Spec, settings: Any = None):
         self.mdp, self.spec = mdp, spec
         self.settings = settings if isinstance(settings, ModelBasedConfig) else ModelBasedConfig.from_dict(settings)
+        self._tables: dict[str, tuple[ModelState, np.ndarray]] = {}  # the last certified table per subsystem
 
     @cached_property
     def _episodes(self) -> dict[str, TabularEpisodes]:
@@ -231,8 +232,12 @@ class ModelBasedTrainer:
 
     def table(self, subsystem: str, state: ModelState) -> np.ndarray:
         """The certified policy: greedy with T_c steps to go in the pessimistic model, over the model's states."""
-        horizon = self.spec.subsystem(subsystem).horizon
-        return greedy_optimal_table(self.model(state, False), [(self.mdp.n_states,)], horizon)[: self.mdp.n_states]
+        cached = self._tables.get(subsystem)
+        if cached is None or cached[0] is not state:  # states are never changed in place: identity will do
+            horizon = self.spec.subsystem(subsystem).horizon
+            table = greedy_optimal_table(self.model(state, False), [(self.mdp.n_states,)], horizon)
+            cached = self._tables[subsystem] = (state, table[: self.mdp.n_states])
+        return cached[1]
 
     def rollouts(
         self, subsystem: str, state: ModelState, starts: np.ndarray, n_per_start: int, horizon: int, seed: int

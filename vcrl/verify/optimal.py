@@ -19,6 +19,7 @@ that must not leave its room.
 from __future__ import annotations
 
 import weakref
+from collections import deque
 from collections.abc import Collection
 
 import numpy as np
@@ -56,22 +57,22 @@ def _backup(mdp: TabularMDP, value: np.ndarray) -> np.ndarray:
 
 
 def _value_stages(mdp: TabularMDP, exit_mask: np.ndarray, steps: int, avoid: np.ndarray | None = None):
-    """V_0, V_1, ..., V_steps of the recursion above (exit_mask already excludes lava); `avoid` states stay at 0."""
+    """(V_k, Q_k) for k = 0..steps of the recursion above (Q_0 is None), one backup per stage; exit_mask
+    already excludes lava, and `avoid` states stay at 0."""
     free = ~exit_mask & ~mdp.absorbing
     if avoid is not None:
         exit_mask, free = exit_mask & ~avoid, free & ~avoid
     value = exit_mask.astype(float)
-    yield value
+    yield value, None
     for _ in range(steps):
-        value = np.where(free, _backup(mdp, value).max(axis=1), value)
-        yield value
+        q = _backup(mdp, value)
+        value = np.where(free, q.max(axis=1), value)
+        yield value, q
 
 
 def _optimal_values(mdp: TabularMDP, exit_mask: np.ndarray, steps: int, avoid: np.ndarray | None = None) -> np.ndarray:
     """V_steps of the recursion above."""
-    for value in _value_stages(mdp, exit_mask, steps, avoid):
-        pass
-    return value
+    return deque(_value_stages(mdp, exit_mask, steps, avoid), maxlen=1)[0][0]
 
 
 def optimal_q_values(mdp: TabularMDP, exit_states: Collection[State], horizon: int) -> np.ndarray:
@@ -100,8 +101,9 @@ def greedy_stage_actions(mdp: TabularMDP, exit_states: Collection[State], horizo
         raise ValueError("greedy actions need a horizon of at least 1")
     fast = reach_q_values(mdp, exit_states, discount=0.99, iterations=4 * horizon)
     out = np.empty((horizon, mdp.n_states), np.int64)
-    for k, value in enumerate(_value_stages(mdp, _exit_mask(mdp, exit_states), horizon - 1)):
-        q = _backup(mdp, value)
+    stages = _value_stages(mdp, _exit_mask(mdp, exit_states), horizon)
+    next(stages)  # V_0
+    for k, (_, q) in enumerate(stages):
         out[k] = np.where(q >= q.max(axis=1, keepdims=True) - _TIE, fast, -np.inf).argmax(axis=1)
     return out
 
