@@ -176,7 +176,7 @@ def test_infeasible_from_the_start_tight_horizons(tmp_path):
     routes = dict(re.findall(r"(a-b|c-d) at most ([0-9.e+-]+)", reason))
     assert float(routes["a-b"]) == pytest.approx(ab, abs=1e-9) and float(routes["c-d"]) == pytest.approx(cd, abs=1e-9)
     for n in "abcd":
-        assert f"{n} (sigma* cap: no policy does better than {storm[n]:.6g} within T_c)" in reason
+        assert f"{n} (sigma* cap: no policy does better than {storm[n]:.6g} within T_c from any entry state)" in reason
     assert "capped by a (" in reason and "capped by c (" in reason and "budget cap" not in reason
     opt = {n: v["optimal"] for n, v in s["subsystems"].items()}
     assert opt["a"] * opt["b"] == pytest.approx(ab, abs=1e-9) and opt["c"] * opt["d"] == pytest.approx(cd, abs=1e-9)

@@ -264,6 +264,46 @@ def validate(spec: Spec) -> Spec:
     return spec
 
 
+def decision_states(spec: Spec) -> frozenset:
+    """D: every state at which the composed system can start a subsystem (docs/theorem1.md).
+
+    vcrl runs a subsystem until it first reaches its own exit set, fails, or
+    uses up T_c (Section 3.3), and the task is done at a target state; so a
+    subsystem is only ever entered at the initial state or at an exit state
+    of some subsystem: D = ({s_0} ∪ F_c1 ∪ ... ∪ F_cm) minus F_targ.
+    """
+    out = {spec.task.initial_state}
+    for c in spec.subsystems:
+        out |= c.exit
+    return frozenset(out - spec.task.target)
+
+
+def entered_sets(spec: Spec) -> dict[str, frozenset]:
+    """I_c ∩ D per subsystem: where c can be entered (the initial state if c may start there, and the exits of
+    every subsystem that can precede c: F_c' lies in I_c exactly when c is available at succ(c')).  Empty for
+    a subsystem that can never run."""
+    d = decision_states(spec)
+    return {c.name: c.entry & d for c in spec.subsystems}
+
+
+def restrict_entries(spec: Spec) -> Spec:
+    """The validated spec with every entry set cut down to `entered_sets`, the states it can be entered in.
+
+    Theorem 1 holds with p_c lower-bounding sigma_c on I_c ∩ D alone (docs/theorem1.md, Corollary 1), so this
+    is the entry set that certification, sigma* and training need: a cell written as an entry keeps the
+    facings in which a predecessor exits there.  A subsystem that can never run keeps its entry set (its HLM
+    class is unreachable).  Every exit set stays inside or outside every entry set, so the result is
+    composable; its HLM is the original on every class holding a state of D; restricting twice changes
+    nothing.  Returns `spec` itself when nothing changes.
+    """
+    validate(spec)
+    entered = entered_sets(spec)
+    if all(entered[c.name] in (c.entry, frozenset()) for c in spec.subsystems):
+        return spec
+    subs = tuple(replace(c, entry=entered[c.name]) if entered[c.name] else c for c in spec.subsystems)
+    return validate(replace(spec, subsystems=subs))
+
+
 def spec_from_dict(data: Any, delta: float | None = None) -> Spec:
     """Build and validate a spec from parsed YAML/JSON data; `delta` overrides the file's."""
     if not isinstance(data, Mapping):

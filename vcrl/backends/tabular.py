@@ -34,7 +34,7 @@ from vcrl.learn import OnUpdate, TabularTrainer
 from vcrl.mdp import TabularMDP
 from vcrl.spec import Spec
 from vcrl.trainer_names import BUILTIN_TRAINERS
-from vcrl.verify import optimal_subsystem_success
+from vcrl.verify import SubtaskResult, optimal_subsystem_success
 from vcrl.verify.estimate import Estimate, estimate_from_counts, split_rollouts
 from vcrl.verify.montecarlo import simulate_composite, simulate_subtask
 
@@ -131,9 +131,18 @@ class TabularBackend:
         self._tables[name] = (state, table)
         return table
 
+    @cached_property
+    def _optimal(self) -> dict[str, SubtaskResult]:
+        """sigma*_c at every entry state, per subsystem (one finite-horizon value iteration each)."""
+        return {c.name: optimal_subsystem_success(self.mdp, c) for c in self.spec.subsystems}
+
     def capability_bounds(self) -> dict[str, float]:
         """inf_s sigma*_c(s) per subsystem: no policy can exceed it (a sound hard upper bound on p_c)."""
-        return {c.name: optimal_subsystem_success(self.mdp, c).infimum for c in self.spec.subsystems}
+        return {n: r.infimum for n, r in self._optimal.items()}
+
+    def capability_ceilings(self) -> dict[str, float]:
+        """sup_s sigma*_c(s) per subsystem over its entry states: no policy succeeds more often from any of them."""
+        return {n: float(r.values.max()) for n, r in self._optimal.items()}
 
     def estimate(self, name: str, state, n_rollouts: int, confidence: float, seed: int) -> Estimate:
         """Rollouts from each entry state, with a Clopper-Pearson lower bound on the worst one."""

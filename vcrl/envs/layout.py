@@ -48,7 +48,7 @@ import yaml
 
 from vcrl import yamlio
 from vcrl.fields import check_keys
-from vcrl.spec import Spec, SpecError, Subsystem, Task, validate
+from vcrl.spec import Spec, SpecError, Subsystem, Task, restrict_entries, validate
 
 State = tuple[int, int, int]
 
@@ -151,11 +151,14 @@ class Layout:
         _check_states(self)
         _check_rooms(self)
         try:
-            validate(self._raw_spec(self.delta))
+            spec = restrict_entries(self._raw_spec(self.delta))
         except LayoutError:
             raise
         except SpecError as exc:
             raise LayoutError(f"{self._where}{exc}") from exc
+        # entry sets hold only the states a subsystem can be entered in (vcrl.spec.restrict_entries): a cell written as an
+        # entry keeps the facings in which a predecessor exits there (or the initial state)
+        object.__setattr__(self, "subsystems", spec.subsystems)
 
     # -- geometry ---------------------------------------------------------------
 

@@ -45,6 +45,7 @@ end-to-end certificate (`vcrl.icrl.loop`).
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -62,7 +63,7 @@ from vcrl.envs.subsystem_env import (
     set_attribute,
     wrap_observation,
 )
-from vcrl.spec import Spec, SpecError, Subsystem, Task, validate
+from vcrl.spec import Spec, SpecError, Subsystem, Task, restrict_entries
 
 _REGION_KEYS = {"cells", "box", "disc", "predicate", "reset"}
 _KINDS = ("cells", "box", "disc", "predicate")
@@ -271,9 +272,12 @@ def statistical_system(data: Mapping, source: str, name: str, env_spec: Mapping,
         {"name": name, "system": source},
     )
     try:
-        validate(spec)
+        spec = restrict_entries(spec)  # entry regions: only those a subsystem can be entered in (docs/theorem1.md)
     except SpecError as exc:
         raise _err(source, str(exc)) from None
+    entered = {c.name: c.entry for c in spec.subsystems}
+    subs = {n: replace(c, entry=tuple(r for r in c.entry if r in entered[n])) for n, c in subs.items()}
+    task = replace(task, subsystems=subs)
     check_geometry(task, source)
     wrappers = _wrappers(data.get("observation"), source)
     probe(task, lambda: make_env(env_spec, source), seed, source)

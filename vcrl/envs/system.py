@@ -51,7 +51,7 @@ from vcrl import yamlio
 from vcrl.envs.subsystem_env import RegionTask
 from vcrl.fields import check_keys
 from vcrl.mdp import TabularMDP
-from vcrl.spec import Spec, SpecError, Subsystem, Task, as_state, validate
+from vcrl.spec import Spec, SpecError, Subsystem, Task, as_state, restrict_entries
 
 MODELS = ("toy-text", "minigrid")
 _TOP = {"name", "description", "env", "model", "slip", "delta", "horizon", "initial", "target", "failure"}
@@ -302,7 +302,7 @@ def system_from_dict(data: Mapping, source: str, delta: float | None = None) -> 
         Task(initial, regions[data["target"]], float(task_delta)), tuple(subs), {"name": name, "system": source}
     )
     try:
-        validate(spec)
+        spec = restrict_entries(spec)  # entry sets: only where a subsystem can be entered (docs/theorem1.md)
     except SpecError as exc:
         raise SystemFileError(f"{source}: {exc}") from None
     return System(name, source, env_spec, model, mdp, spec, regions, data.get("slip"))

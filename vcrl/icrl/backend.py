@@ -11,8 +11,12 @@ matching protocol below.
   every policy induces a table over its states (`table`), so sigma_c and the
   composite success are computed exactly by `vcrl.verify` (Section 5.1 with
   the infimum over I_c, Theorem 1 exact for the stated model and policy).
-- `Capability.CAPABILITY_BOUNDS`: the backend knows inf_s sigma*_c(s), the best
-  any policy can do within T_c, a hard cap on p_c for the refinement.
+- `Capability.CAPABILITY_BOUNDS`: the backend knows sigma*_c(s), the best any
+  policy can do within T_c from s, at every entry state: its infimum is a
+  hard cap on p_c for the refinement (Theorem 1 needs p_c <= sigma_c(s) at
+  every entry state), and its supremum bounds what any composed system can
+  reach (docs/theorem1.md, Proposition 2: the only ground for a claim that no
+  policy can reach 1 - delta).
 - `Capability.FINITE_ENTRY`: every entry set in `spec` is the finite set of
   states the subsystem can be entered in, and `estimate` rolls out from each
   of them, so per-state bounds cover the infimum Theorem 1 needs.  Without it
@@ -121,7 +125,12 @@ class CapabilityBoundedBackend(Backend, Protocol):
     """A backend declaring `Capability.CAPABILITY_BOUNDS`."""
 
     def capability_bounds(self) -> dict[str, float]:
-        """inf_s sigma*_c(s) per subsystem: no policy can exceed it within T_c."""
+        """inf over entry states of sigma*_c(s) per subsystem: no policy's certified p_c can exceed it."""
+        ...
+
+    def capability_ceilings(self) -> dict[str, float]:
+        """sup over entry states of sigma*_c(s) per subsystem: no policy succeeds more often from any state the
+        subsystem can be entered in."""
         ...
 
 

@@ -66,7 +66,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from vcrl.hlm import HLM, build_hlm, max_reach
-from vcrl.hlm.planning import Plan
+from vcrl.hlm.planning import Plan, ShortestPathGraph
 from vcrl.icrl.backend import Backend, Capability, bounded_backend, exact_backend
 from vcrl.icrl.config import ICRLConfig
 from vcrl.icrl.executor import EstimateTask, Executor, LocalExecutor, TrainTask
@@ -75,11 +75,14 @@ from vcrl.icrl.state import LoopState, SubsystemRecord
 from vcrl.properties import Reach
 from vcrl.spec import Spec
 from vcrl.synthesis import Decomposition, allocate
+from vcrl.synthesis.exact import explain_infeasible
 from vcrl.verify import composite_success, subsystem_success
 from vcrl.verify.certify import CERTIFY_POWER, SubsystemCertificate, attempt_alpha, rollouts_to_certify
 from vcrl.verify.estimate import clopper_pearson_lower, clopper_pearson_upper, subsystem_confidence
 
 STATUSES = ("satisfied", "infeasible", "budget_exhausted")
+#: how far below 1 - delta a bound must lie before it proves anything (float64 value iteration is good to ~1e-12)
+_PROOF_SLACK = 1e-9
 _CERTIFY = 4  # seed purpose of certification rollouts: a stream of their own, never shared with estimation
 
 
@@ -372,31 +375,85 @@ class ICRL:
     # -- verdicts ---------------------------------------------------------------------------
 
     def _infeasible_reason(self, dec: Decomposition, state: LoopState) -> str:
-        """Why no route reaches 1 - delta, naming for each blocking cap whether it is sigma* or a budget cap."""
+        """Why no route reaches 1 - delta under the hard caps, and what that proves (docs/theorem1.md).
+
+        The verdict is decided on whole HLMs, never on the caps a message shows:
+        - "infeasible: no policy can reach 1 - delta" only when it is proved: the HLM with p_c = sup over the
+          states c can be entered in of sigma*_c misses 1 - delta (Proposition 2: no composed system of these
+          subsystems, whatever its policies, does better);
+        - else "not certifiable by Theorem 1 with these entry sets" when the sigma* caps alone (p_c = inf over
+          entry states of sigma*_c, which bounds every certified p_c) miss it;
+        - else "not certifiable under the caps": a budget cap is binding.
+        Each shown route names its caps and what they are."""
         reason = dec.reason
         assert reason is not None
-        budget_capped = False
+        required, hlm = reason.required, build_hlm(self.spec)
+        if ShortestPathGraph(hlm).path_from_initial(np.zeros(hlm.n_subsystems)) is None:  # no composed system succeeds
+            return f"infeasible: no route of subsystems leads from the initial state to the target (required {required:.10g})"
+        bounded = bounded_backend(self.backend)
+        ceilings = bounded.capability_ceilings() if bounded is not None and self.config.capability_bounds else None
+        ceiling_value = None if ceilings is None else max_reach(hlm, hlm.params(ceilings)).value
+        if ceilings is not None and ceiling_value is not None and ceiling_value < required - _PROOF_SLACK:
+            routes = explain_infeasible(hlm, hlm.params(ceilings), required)
+            shown = [
+                f"{'-'.join(r.path)} at most {r.max_success:.10g}"
+                + (
+                    ", capped by "
+                    + ", ".join(
+                        f"{n} (sigma* cap: no policy does better than {ceilings[n]:.6g} within T_c from any entry state)"
+                        for n in r.blocking
+                    )
+                    if r.blocking
+                    else ""
+                )
+                for r in routes.routes
+            ]
+            what = "; ".join(shown) if shown else "no route has a subsystem that can succeed"
+            return (
+                "infeasible: no policy can reach 1 - delta within the horizons: at most "
+                f"{ceiling_value:.10g} < {required:.10g} even with every subsystem at its best from its best entry "
+                f"state: {what}"
+            )
+        inf_caps = {
+            c.name: (state.subsystems[c.name].optimal if self.config.capability_bounds else None)
+            for c in self.spec.subsystems
+        }
+        sigma_value = max_reach(hlm, hlm.params({n: 1.0 if v is None else v for n, v in inf_caps.items()})).value
+        sigma_only = sigma_value < required - _PROOF_SLACK
+
+        def budget_capped(name: str) -> bool:
+            rec = state.subsystems[name]
+            return rec.capped and (rec.optimal is None or rec.lower_bound < rec.optimal - 1e-12)
 
         def cap(name: str) -> str:
-            nonlocal budget_capped
             rec = state.subsystems[name]
-            if rec.capped and (rec.optimal is None or rec.lower_bound < rec.optimal - 1e-12):
-                budget_capped = True
+            if budget_capped(name):
                 what = "estimated" if self.statistical else "exact"
                 return f"{name} (budget cap: {what} {rec.lower_bound:.6g}, not certifiable after {rec.steps} steps)"
-            return f"{name} (sigma* cap: no policy does better than {rec.optimal:.6g} within T_c)"
+            return f"{name} (sigma* cap: no policy does better than {rec.optimal:.6g} within T_c from its worst entry state)"
+
+        def capped_on(route) -> list[str]:  # every budget cap on the route, however near 1, and the blocking ones
+            return [n for n in route.path if n in route.blocking or budget_capped(n)]
 
         routes = [
             f"{'-'.join(r.path)} at most {r.max_success:.10g}"
-            + (f", capped by {', '.join(cap(n) for n in r.blocking)}" if r.blocking else "")
+            + (f", capped by {', '.join(cap(n) for n in capped_on(r))}" if capped_on(r) else "")
             for r in reason.routes
         ]
-        if not reason.routes:
-            return f"no route reaches the goal (required {reason.required:.10g})"
-        body = f"at most {reason.best_success:.10g} < {reason.required:.10g}: " + "; ".join(routes)
-        if budget_capped or self.statistical:
-            return "not certifiable under the caps: " + body
-        return "infeasible: no policy can reach 1 - delta within the horizons: " + body
+        body = f"at most {reason.best_success:.10g} < {required:.10g}: " + (
+            "; ".join(routes) if routes else "every route has a subsystem capped at 0"
+        )
+        if sigma_only:
+            best = (
+                ""
+                if ceiling_value is None
+                else (
+                    f"; from the states each subsystem can best be entered in, policies could reach {ceiling_value:.10g}, "
+                    "so the composed system may still succeed"
+                )
+            )
+            return f"not certifiable by Theorem 1 with these entry sets: {body}{best}"
+        return "not certifiable under the caps: " + body
 
     # -- the loop ------------------------------------------------------------------------------
 

@@ -1,0 +1,371 @@
+"""Entry sets restricted to where subsystems are entered (Corollary 1), and impossibility only when proved
+(Proposition 2): docs/theorem1.md.
+
+The oracle is an independent dynamic program over the product of a layout's
+MDP with its subsystems, written here from the layout's raw moves
+(`vcrl.envs.tabular.move`, the slip matrix) and the subsystems as the layout
+dict declares them (not as vcrl restricts them):
+
+    V(x)       = max over c with x in I_c of W_c(x, T_c)     (a decision at x; 0 if no entry set holds x)
+    W_c(y, 0)  = done_c(y);  W_c(y, k) = done_c(y) if y in F_c, 0 on lava,
+                 else max_a sum_b slip[a, b] W_c(move(y, b), k - 1)
+    done_c(y)  = 1 if y is a target state, else V(y)
+
+iterated from V = 0 to its least fixed point.  V(s_0) is the best any
+composed system of these subsystems can do: the meta-policy may read the
+state (not just its HLM class) and the subsystem policies the steps left,
+so it bounds vcrl's composed systems from above.  Evaluating fixed tables
+and a fixed meta-policy the same way gives the exact success of what a run
+produced, independently of vcrl.verify.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from vcrl.backends.labyrinth import LabyrinthBackend
+from vcrl.envs.layout import LAVA, layout_from_dict
+from vcrl.envs.tabular import move, slip_matrix
+from vcrl.hlm import build_hlm
+from vcrl.icrl import ICRL, ICRLConfig
+from vcrl.spec import entered_sets, restrict_entries, spec_from_dict
+
+# ---------------------------------------------------------------- the oracle
+
+
+class Product:
+    """A layout's MDP with its declared subsystems, for the product dynamic program above."""
+
+    def __init__(self, layout, declared: dict[str, tuple[set, set, int]]):
+        self.layout = layout
+        self.states = list(layout.states)
+        self.index = {s: i for i, s in enumerate(self.states)}
+        self.nxt = np.array([[self.index[move(layout, s, b)] for b in range(3)] for s in self.states])
+        self.lava = np.array([layout.cells[x, y] == LAVA for x, y, _ in self.states])
+        self.slip = slip_matrix(layout.slip, layout.convention)  # P(action b happens | a chosen)
+        self.target = np.array([s in layout.target for s in self.states])
+        self.subs = {n: (self._mask(entry), self._mask(exit_), int(h)) for n, (entry, exit_, h) in declared.items()}
+
+    def _mask(self, states) -> np.ndarray:
+        m = np.zeros(len(self.states), bool)
+        m[[self.index[s] for s in states]] = True
+        return m
+
+    def _completion(self, name: str, done: np.ndarray, table: np.ndarray | None) -> np.ndarray:
+        """P(c completes, weighted by `done` at its exit) from every state within T_c: the best policy's
+        (table None, value iteration over the steps left) or a fixed table's."""
+        _, exit_, horizon = self.subs[name]
+        w = np.where(exit_, done, 0.0)
+        for _ in range(horizon):
+            q = np.einsum("ab,sb->sa", self.slip, w[self.nxt])  # Q(s, a) with one step fewer to go
+            best = q.max(axis=1) if table is None else (table * q).sum(axis=1)
+            w = np.where(exit_, done, np.where(self.lava, 0.0, best))
+        return w
+
+    def values(self, tables=None, choice=None, iterations: int = 2000) -> np.ndarray:
+        """V at every state: the best composed system (tables None), or fixed tables with a fixed meta choice
+        (`choice(x)` -> subsystem name or None at a decision in state x)."""
+        v = np.zeros(len(self.states))
+        for _ in range(iterations):
+            done = np.where(self.target, 1.0, v)
+            new = np.zeros_like(v)
+            for n, (entry, _, _) in self.subs.items():
+                if tables is None:
+                    new = np.where(entry, np.maximum(new, self._completion(n, done, None)), new)
+                else:
+                    w = self._completion(n, done, tables[n])
+                    picked = np.array([entry[i] and choice(s) == n for i, s in enumerate(self.states)])
+                    new = np.where(picked, w, new)
+            if np.max(np.abs(new - v)) < 1e-14:
+                return new
+            v = new
+        return v
+
+    def sigma_star(self, name: str) -> np.ndarray:
+        """sigma*_c at every state: the best policy's P(reach F_c within T_c), lava failing."""
+        return self._completion(name, np.ones(len(self.states)), None)
+
+
+def best_composed(layout, declared) -> float:
+    p = Product(layout, declared)
+    return float(p.values()[p.index[tuple(layout.initial_state)]])
+
+
+# ---------------------------------------------------------------- random layouts with multi-state entries
+
+FACINGS = [0, 1, 2, 3]
+
+
+@st.composite
+def layouts(draw):
+    """A small gridworld with lava, a start, a goal and up to three waypoint cells; subsystems between them
+    (the start, a waypoint's whole cell or the goal), exiting a waypoint in a random subset of its facings, so
+    that entry sets of whole cells hold facings no predecessor exits in."""
+    w, h = draw(st.integers(3, 4)), draw(st.integers(1, 3))
+    cells = [(x, y) for x in range(1, w + 1) for y in range(1, h + 1)]
+    order = draw(st.permutations(cells))
+    n_way = draw(st.integers(1, 3))
+    start, goal, ways = order[0], order[1], list(order[2 : 2 + n_way])
+    if len(ways) < n_way:
+        ways = ways or [order[-1]]
+    lava = {c for c in order[2 + n_way :] if draw(st.floats(0, 1)) < 0.2}
+    rows = []
+    for y in range(h + 2):
+        row = ""
+        for x in range(w + 2):
+            c = (x, y)
+            row += (
+                "#"
+                if x in (0, w + 1) or y in (0, h + 1)
+                else "S"
+                if c == start
+                else "G"
+                if c == goal
+                else "L"
+                if c in lava
+                else "."
+            )
+        rows.append(row)
+    d0 = draw(st.sampled_from(FACINGS))
+    s0 = (*start, d0)
+    nodes = ["S", *range(len(ways)), "G"]
+    subs, declared = [], {}
+    for i in nodes[:-1]:
+        for j in nodes[1:]:
+            chain = (i, j) in (("S", 0), (0, "G"))  # a route through the first waypoint's whole cell, always
+            if i == j or not (chain or draw(st.booleans())):
+                continue
+            name = f"c{len(subs)}"
+            if i == "S":
+                whole = draw(st.booleans())
+                entry = [[*start]] if whole else "start"
+                entry_set = {(*start, d) for d in FACINGS} if whole else {s0}
+            else:
+                entry, entry_set = [[*ways[i]]], {(*ways[i], d) for d in FACINGS}
+            if j == "G":
+                exit_, exit_set = "target", {(*goal, d) for d in FACINGS}
+            else:
+                ds = draw(st.lists(st.sampled_from(FACINGS), min_size=1, max_size=2, unique=True))
+                exit_, exit_set = [[*ways[j], d] for d in ds], {(*ways[j], d) for d in ds}
+            a, b = start if i == "S" else ways[i], goal if j == "G" else ways[j]
+            horizon = abs(a[0] - b[0]) + abs(a[1] - b[1]) + draw(st.integers(0, 4))  # tight: facings matter
+            subs.append({"name": name, "entry": entry, "exit": exit_, "horizon": horizon})
+            declared[name] = (entry_set, exit_set, horizon)
+    from_start = any(s["entry"] == "start" or s["entry"] == [[*start]] for s in subs)
+    if not from_start or not any(s["exit"] == "target" for s in subs):  # s_0 needs a subsystem, F_targ an exit
+        horizon = draw(st.integers(2, 10))
+        subs.append({"name": "cg", "entry": "start", "exit": "target", "horizon": horizon})
+        declared["cg"] = ({s0}, {(*goal, d) for d in FACINGS}, horizon)
+    slip = draw(st.sampled_from([0.0, 0.05, 0.1, 0.2]))
+    delta = draw(st.sampled_from([0.02, 0.05, 0.1, 0.2, 0.4]))
+    data = {
+        "name": "random",
+        "map": "\n".join(rows),
+        "slip": {"probability": slip, "convention": "paper"},
+        "initial_state": list(s0),
+        "target": "goal",
+        "delta": delta,
+        "subsystems": subs,
+    }
+    return data, declared
+
+
+def run_optimal(layout):
+    """ICRL with the value-iteration trainer: a few small trainings, so that runs end in milliseconds."""
+    backend = LabyrinthBackend(layout, trainer="optimal")
+    loop = ICRL(backend, ICRLConfig(n_train=10, n_max=20, rollouts=20))
+    return loop, loop.run()
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(layouts())
+def test_verdicts_are_true_against_the_best_composed_system(case):
+    data, declared = case
+    layout = layout_from_dict(data)
+    best = best_composed(layout, declared)
+    loop, state = run_optimal(layout)
+    delta = layout.delta
+    if state.reason.startswith("infeasible: no"):  # "no policy can reach" or "no route": claims of impossibility
+        assert best < 1 - delta, (state.reason, best)
+    # whatever the verdict, the final guarantee holds for what the run produced (Corollary 1), checked by
+    # evaluating its tables and its meta-policy in the product
+    record = state.history[-1]
+    hlm = build_hlm(loop.spec)
+    plan_rows = _plan_choice(loop, state, hlm)
+    tables = {n: loop.backend.table(n, loop.policies.get(n)) for n in declared}
+    p = Product(layout, declared)
+    exact = p.values(tables, plan_rows)[p.index[tuple(layout.initial_state)]]
+    assert exact >= record["guaranteed_success"] - 1e-9
+    if state.status == "satisfied":
+        assert exact >= 1 - delta - 1e-9
+    # Proposition 2: no composed system beats the HLM with sup over the entered states of sigma*_c
+    entered = entered_sets(spec_from_dict(_spec_data(layout, declared)))
+    pbar = {n: (max(p.sigma_star(n)[p.index[s]] for s in e) if e else 0.0) for n, e in entered.items()}
+    vbar = _hlm_max_reach(hlm, pbar)
+    assert best <= vbar + 1e-9
+
+
+def _plan_choice(loop, state, hlm):
+    from vcrl.icrl.loop import planned
+
+    _, plan = planned(loop.spec, state)
+    return lambda s: None if not plan.policy.rows[hlm.class_of(s)] else hlm.names[plan.policy.choice(hlm.class_of(s))]
+
+
+def _spec_data(layout, declared) -> dict:
+    """The declared subsystems as a plain spec (states as lists), independent of the layout's restriction."""
+    return {
+        "initial_state": list(layout.initial_state),
+        "target": [list(s) for s in sorted(layout.target)],
+        "subsystems": [
+            {"name": n, "entry": [list(s) for s in sorted(e)], "exit": [list(s) for s in sorted(f)], "horizon": h}
+            for n, (e, f, h) in declared.items()
+        ],
+    }
+
+
+def _hlm_max_reach(hlm, p: dict) -> float:
+    """The HLM's maximal reach probability by value iteration over its classes (the Bellman oracle)."""
+    from conftest import bellman_max_reach
+
+    return float(bellman_max_reach(hlm, hlm.params(p))[hlm.initial])
+
+
+# ---------------------------------------------------------------- the corridor of the issue
+
+CORRIDOR = {
+    "name": "corridor",
+    "map": "#######\n#S...G#\n#######",
+    "slip": {"probability": 0.1, "convention": "paper"},
+    "start_direction": "east",
+    "target": "goal",
+    "delta": 0.1,
+    "horizon": 20,
+    "subsystems": [
+        {"name": "A", "entry": "start", "exit": [[3, 1, 0]]},
+        {"name": "B", "entry": [[3, 1]], "exit": "target", "horizon": 4},
+    ],
+}
+CORRIDOR_DECLARED = {
+    "A": ({(1, 1, 0)}, {(3, 1, 0)}, 20),
+    "B": ({(3, 1, d) for d in FACINGS}, {(5, 1, d) for d in FACINGS}, 4),
+}
+
+
+def test_the_corridor_is_satisfied_where_the_old_rule_claimed_impossibility():
+    """A exits facing east; B's entry is the whole cell.  The old rule (caps inf over the declared I_B of
+    sigma*_B) claimed "no policy can reach 1 - delta: at most 0.6922"; the product says 0.955 >= 0.9."""
+    layout = layout_from_dict(CORRIDOR)
+    p = Product(layout, CORRIDOR_DECLARED)
+    best = best_composed(layout, CORRIDOR_DECLARED)
+    assert best >= 0.9
+    # negative control: the old verdict, from the declared entry sets, is contradicted by the oracle
+    sigma_b = p.sigma_star("B")
+    old_cap = min(sigma_b[p.index[s]] for s in CORRIDOR_DECLARED["B"][0])
+    assert old_cap < 0.9 <= best
+    assert layout.subsystem("B").entry == frozenset({(3, 1, 0)})  # where A leaves it
+    _, state = run_optimal(layout)
+    assert state.status == "satisfied", state.reason
+
+
+def test_not_certifiable_by_theorem1_is_not_called_impossible():
+    """B entered in two facings, one easy and one hard: the infimum misses 1 - delta, the best entry state
+    would not, so the verdict must not claim impossibility."""
+    data = dict(CORRIDOR, delta=0.1)
+    data["subsystems"] = [
+        {"name": "A", "entry": "start", "exit": [[3, 1, 0]]},
+        {"name": "A2", "entry": "start", "exit": [[3, 1, 2]], "horizon": 20},
+        {"name": "B", "entry": [[3, 1]], "exit": "target", "horizon": 4},
+    ]
+    layout = layout_from_dict(data)
+    assert layout.subsystem("B").entry == frozenset({(3, 1, 0), (3, 1, 2)})
+    declared = {
+        "A": ({(1, 1, 0)}, {(3, 1, 0)}, 20),
+        "A2": ({(1, 1, 0)}, {(3, 1, 2)}, 20),
+        "B": ({(3, 1, d) for d in FACINGS}, {(5, 1, d) for d in FACINGS}, 4),
+    }
+    assert best_composed(layout, declared) >= 0.9  # route A then B succeeds often enough
+    _, state = run_optimal(layout)
+    assert state.status == "infeasible"
+    assert state.reason.startswith("not certifiable by Theorem 1 with these entry sets"), state.reason
+
+
+def test_a_proved_impossibility_is_called_so():
+    layout = layout_from_dict(
+        dict(CORRIDOR, subsystems=[CORRIDOR["subsystems"][0], dict(CORRIDOR["subsystems"][1], horizon=1)])
+    )
+    declared = dict(CORRIDOR_DECLARED, B=(CORRIDOR_DECLARED["B"][0], CORRIDOR_DECLARED["B"][1], 1))
+    assert best_composed(layout, declared) < 0.9  # the goal is two cells east: one step cannot reach it
+    _, state = run_optimal(layout)
+    assert state.reason.startswith("infeasible: no policy can reach 1 - delta"), state.reason
+
+
+# ---------------------------------------------------------------- restrict_entries on random specs
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data())
+def test_restricting_keeps_the_reachable_hlm_and_is_idempotent(data):
+    from conftest import small_spec_dicts
+
+    spec = spec_from_dict(data.draw(small_spec_dicts(estimates=False)))
+    restricted = restrict_entries(spec)
+    assert restrict_entries(restricted) == restricted
+    for a, b in zip(spec.subsystems, restricted.subsystems, strict=True):
+        assert b.entry <= a.entry and b.exit == a.exit
+    h0, h1 = build_hlm(spec), build_hlm(restricted)
+    # every decision state sits in a class with the same subsystems available, and each subsystem leads to the
+    # class with the same subsystems
+    decisions = {spec.task.initial_state} | {s for c in spec.subsystems for s in c.exit} - spec.task.target
+    for s in decisions:
+        assert h0.states[h0.class_of(s)].available == h1.states[h1.class_of(s)].available
+    for k in range(h0.n_subsystems):
+        assert h0.states[h0.succ[k]].available == h1.states[h1.succ[k]].available
+
+
+def test_a_subsystem_that_can_never_run_keeps_its_entry():
+    data = {
+        "initial_state": "s0",
+        "target": ["g"],
+        "subsystems": [
+            {"name": "a", "entry": ["s0", "x"], "exit": ["g"], "horizon": 3},
+            {"name": "b", "entry": ["y"], "exit": ["g"], "horizon": 3},
+        ],
+    }
+    spec = restrict_entries(spec_from_dict(data))
+    assert spec.subsystem("a").entry == frozenset({"s0"})
+    assert spec.subsystem("b").entry == frozenset({"y"})
+
+
+@pytest.mark.parametrize("facings", [[0], [0, 2], [0, 1, 2, 3]])
+def test_layout_entry_cells_keep_the_facings_predecessors_exit_in(facings):
+    data = dict(CORRIDOR)
+    data["subsystems"] = [
+        {"name": "A", "entry": "start", "exit": [[3, 1, d] for d in facings]},
+        {"name": "B", "entry": [[3, 1]], "exit": "target", "horizon": 4},
+    ]
+    layout = layout_from_dict(data)
+    assert layout.subsystem("B").entry == frozenset((3, 1, d) for d in facings)
+
+
+def test_a_budget_cap_near_one_is_never_called_impossible():
+    """The verdict is decided on whole HLMs, not on the caps a message shows: explain_infeasible leaves caps
+    within 1e-6 of 1 out of its `blocking` lists, and the old verdict, read from those lists, called a budget cap
+    of 1 - 1e-7 (with 1 - delta = 1 - 1e-8) "no policy can reach 1 - delta"."""
+    from vcrl.icrl.loop import planning_spec
+
+    data = dict(CORRIDOR, slip={"probability": 0.0, "convention": "paper"}, delta=1e-8)
+    loop = ICRL(LabyrinthBackend(layout_from_dict(data), trainer="optimal"), ICRLConfig(n_train=10, n_max=20))
+    state = loop.initial_state()
+    assert state.subsystems["B"].optimal == 1.0  # no slip: two steps east within 4
+    state.subsystems["A"].lower_bound = 1.0
+    b = state.subsystems["B"]
+    b.capped, b.lower_bound, b.steps = True, 1 - 1e-7, 20  # trained N_max steps and stuck just below 1
+    dec, _ = loop._decompose(planning_spec(loop.spec, state), state)
+    assert not dec.feasible and all("B" not in r.blocking for r in dec.reason.routes)  # what the old rule read
+    reason = loop._infeasible_reason(dec, state)
+    assert reason.startswith("not certifiable under the caps"), reason
+    assert "B (budget cap" in reason
