@@ -31,23 +31,52 @@ from vcrl.envs.layout import LAVA, layout_from_dict
 from vcrl.envs.tabular import move, slip_matrix
 from vcrl.hlm import build_hlm
 from vcrl.icrl import ICRL, ICRLConfig
+from vcrl.icrl.loop import planned
 from vcrl.spec import entered_sets, restrict_entries, spec_from_dict
 
 # ---------------------------------------------------------------- the oracle
 
 
 class Product:
-    """A layout's MDP with its declared subsystems, for the product dynamic program above."""
+    """An MDP's raw outcomes (next[s, a, k] with probability prob[s, a, k]; failure states absorbing) with its
+    declared subsystems (name -> (entry, exit, T_c) as sets of states), for the product dynamic program above."""
 
-    def __init__(self, layout, declared: dict[str, tuple[set, set, int]]):
-        self.layout = layout
-        self.states = list(layout.states)
+    def __init__(self, states, nxt, prob, fail, target, declared: dict[str, tuple[set, set, int]]):
+        self.states, self.nxt, self.prob, self.fail = list(states), nxt, prob, fail
         self.index = {s: i for i, s in enumerate(self.states)}
-        self.nxt = np.array([[self.index[move(layout, s, b)] for b in range(3)] for s in self.states])
-        self.lava = np.array([layout.cells[x, y] == LAVA for x, y, _ in self.states])
-        self.slip = slip_matrix(layout.slip, layout.convention)  # P(action b happens | a chosen)
-        self.target = np.array([s in layout.target for s in self.states])
+        self.target = self._mask(target)
         self.subs = {n: (self._mask(entry), self._mask(exit_), int(h)) for n, (entry, exit_, h) in declared.items()}
+
+    @classmethod
+    def of_layout(cls, layout, declared):
+        """From the layout's raw moves and slip matrix: outcome b of action a is "b happened" (lava fails)."""
+        states = list(layout.states)
+        index = {s: i for i, s in enumerate(states)}
+        moved = np.array([[index[move(layout, s, b)] for b in range(3)] for s in states])
+        slip = slip_matrix(layout.slip, layout.convention)  # P(action b happens | a chosen)
+        nxt = np.broadcast_to(moved[:, None, :], (len(states), 3, 3))
+        prob = np.broadcast_to(slip[None], (len(states), 3, 3))
+        fail = np.array([layout.cells[x, y] == LAVA for x, y, _ in states])
+        return cls(states, nxt, prob, fail, layout.target, declared)
+
+    @classmethod
+    def of_toy_text(cls, env, failure: set, target: set, declared):
+        """From Gymnasium's own `env.unwrapped.P`: a terminated transition ends the episode (nothing moves
+        after it); the failure states fail."""
+        P, n, a_n = env.unwrapped.P, env.unwrapped.observation_space.n, env.unwrapped.action_space.n
+        width = max(len(P[s][a]) for s in range(n) for a in range(a_n))
+        nxt = np.tile(np.arange(n)[:, None, None], (1, a_n, width))
+        prob = np.zeros((n, a_n, width))
+        terminal = {t for s in range(n) for a in range(a_n) for p, t, _, done in P[s][a] if done and p > 0}
+        for s in range(n):
+            for a in range(a_n):
+                if s in terminal:
+                    prob[s, a, 0] = 1.0
+                    continue
+                for k, (p, t, _, _) in enumerate(P[s][a]):
+                    nxt[s, a, k], prob[s, a, k] = t, p
+        fail = np.array([s in failure for s in range(n)])
+        return cls(range(n), nxt, prob, fail, target, declared)
 
     def _mask(self, states) -> np.ndarray:
         m = np.zeros(len(self.states), bool)
@@ -56,41 +85,46 @@ class Product:
 
     def _completion(self, name: str, done: np.ndarray, table: np.ndarray | None) -> np.ndarray:
         """P(c completes, weighted by `done` at its exit) from every state within T_c: the best policy's
-        (table None, value iteration over the steps left) or a fixed table's."""
+        (table None, value iteration over the steps left) or a fixed table's; failure beats the exit."""
         _, exit_, horizon = self.subs[name]
-        w = np.where(exit_, done, 0.0)
+        ok = exit_ & ~self.fail
+        w = np.where(ok, done, 0.0)
         for _ in range(horizon):
-            q = np.einsum("ab,sb->sa", self.slip, w[self.nxt])  # Q(s, a) with one step fewer to go
+            q = (self.prob * w[self.nxt]).sum(axis=2)  # Q(s, a) with one step fewer to go
             best = q.max(axis=1) if table is None else (table * q).sum(axis=1)
-            w = np.where(exit_, done, np.where(self.lava, 0.0, best))
+            w = np.where(ok, done, np.where(self.fail, 0.0, best))
         return w
 
     def values(self, tables=None, choice=None, iterations: int = 2000) -> np.ndarray:
         """V at every state: the best composed system (tables None), or fixed tables with a fixed meta choice
         (`choice(x)` -> subsystem name or None at a decision in state x)."""
         v = np.zeros(len(self.states))
+        picks = None
+        if tables is not None:
+            picks = {
+                n: np.array([entry[i] and choice(s) == n for i, s in enumerate(self.states)])
+                for n, (entry, _, _) in self.subs.items()
+            }
         for _ in range(iterations):
             done = np.where(self.target, 1.0, v)
             new = np.zeros_like(v)
             for n, (entry, _, _) in self.subs.items():
-                if tables is None:
+                if picks is None:
                     new = np.where(entry, np.maximum(new, self._completion(n, done, None)), new)
                 else:
-                    w = self._completion(n, done, tables[n])
-                    picked = np.array([entry[i] and choice(s) == n for i, s in enumerate(self.states)])
-                    new = np.where(picked, w, new)
+                    new = np.where(picks[n], self._completion(n, done, tables[n]), new)
             if np.max(np.abs(new - v)) < 1e-14:
                 return new
             v = new
         return v
 
     def sigma_star(self, name: str) -> np.ndarray:
-        """sigma*_c at every state: the best policy's P(reach F_c within T_c), lava failing."""
+        """sigma*_c at every state: the best policy's P(reach F_c within T_c), failure states failing."""
         return self._completion(name, np.ones(len(self.states)), None)
 
 
 def best_composed(layout, declared) -> float:
-    p = Product(layout, declared)
+    p = Product.of_layout(layout, declared)
     return float(p.values()[p.index[tuple(layout.initial_state)]])
 
 
@@ -173,55 +207,55 @@ def layouts(draw):
     return data, declared
 
 
-def run_optimal(layout):
-    """ICRL with the value-iteration trainer: a few small trainings, so that runs end in milliseconds."""
-    backend = LabyrinthBackend(layout, trainer="optimal")
-    loop = ICRL(backend, ICRLConfig(n_train=10, n_max=20, rollouts=20))
-    return loop, loop.run()
-
-
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(layouts())
 def test_verdicts_are_true_against_the_best_composed_system(case):
     data, declared = case
     layout = layout_from_dict(data)
-    best = best_composed(layout, declared)
-    loop, state = run_optimal(layout)
-    delta = layout.delta
+    loop, state = run_optimal(LabyrinthBackend(layout, trainer="optimal"))
+    check_verdicts(loop, state, Product.of_layout(layout, declared), layout.spec(), declared)
+
+
+def run_optimal(backend):
+    """ICRL with the value-iteration trainer: a few small trainings, so that runs end in milliseconds."""
+    loop = ICRL(backend, ICRLConfig(n_train=10, n_max=20, rollouts=20))
+    return loop, loop.run()
+
+
+def check_verdicts(loop, state, product: Product, spec, declared) -> None:
+    """Every claim of the run against the product: impossibility only where no composed system reaches 1 - delta;
+    the final guarantee (and `satisfied`) below the exact success of the run's own tables and meta-policy
+    (Corollary 1); and no composed system above the HLM with sup over the entered states of sigma*_c
+    (Proposition 2)."""
+    s0, delta = product.index[spec.task.initial_state], spec.task.delta
+    best = float(product.values()[s0])
     if state.reason.startswith("infeasible: no"):  # "no policy can reach" or "no route": claims of impossibility
         assert best < 1 - delta, (state.reason, best)
-    # whatever the verdict, the final guarantee holds for what the run produced (Corollary 1), checked by
-    # evaluating its tables and its meta-policy in the product
-    record = state.history[-1]
     hlm = build_hlm(loop.spec)
-    plan_rows = _plan_choice(loop, state, hlm)
+    _, plan = planned(loop.spec, state)
+
+    def choice(x):
+        k = plan.policy.choice(hlm.class_of(x))
+        return None if k is None else hlm.names[k]
+
     tables = {n: loop.backend.table(n, loop.policies.get(n)) for n in declared}
-    p = Product(layout, declared)
-    exact = p.values(tables, plan_rows)[p.index[tuple(layout.initial_state)]]
-    assert exact >= record["guaranteed_success"] - 1e-9
+    exact = float(product.values(tables, choice)[s0])
+    assert exact >= state.history[-1]["guaranteed_success"] - 1e-9
     if state.status == "satisfied":
         assert exact >= 1 - delta - 1e-9
-    # Proposition 2: no composed system beats the HLM with sup over the entered states of sigma*_c
-    entered = entered_sets(spec_from_dict(_spec_data(layout, declared)))
-    pbar = {n: (max(p.sigma_star(n)[p.index[s]] for s in e) if e else 0.0) for n, e in entered.items()}
-    vbar = _hlm_max_reach(hlm, pbar)
-    assert best <= vbar + 1e-9
+    entered = entered_sets(spec_from_dict(_spec_data(spec, declared)))
+    pbar = {n: (max(product.sigma_star(n)[product.index[x]] for x in e) if e else 0.0) for n, e in entered.items()}
+    assert best <= _hlm_max_reach(hlm, pbar) + 1e-9
 
 
-def _plan_choice(loop, state, hlm):
-    from vcrl.icrl.loop import planned
-
-    _, plan = planned(loop.spec, state)
-    return lambda s: None if not plan.policy.rows[hlm.class_of(s)] else hlm.names[plan.policy.choice(hlm.class_of(s))]
-
-
-def _spec_data(layout, declared) -> dict:
-    """The declared subsystems as a plain spec (states as lists), independent of the layout's restriction."""
+def _spec_data(spec, declared) -> dict:
+    """The declared subsystems as a plain spec (states as lists), independent of vcrl's restriction."""
+    listed = lambda s: list(s) if isinstance(s, tuple) else s
     return {
-        "initial_state": list(layout.initial_state),
-        "target": [list(s) for s in sorted(layout.target)],
+        "initial_state": listed(spec.task.initial_state),
+        "target": [listed(x) for x in sorted(spec.task.target)],
         "subsystems": [
-            {"name": n, "entry": [list(s) for s in sorted(e)], "exit": [list(s) for s in sorted(f)], "horizon": h}
+            {"name": n, "entry": [listed(x) for x in sorted(e)], "exit": [listed(x) for x in sorted(f)], "horizon": h}
             for n, (e, f, h) in declared.items()
         ],
     }
@@ -232,6 +266,73 @@ def _hlm_max_reach(hlm, p: dict) -> float:
     from conftest import bellman_max_reach
 
     return float(bellman_max_reach(hlm, hlm.params(p))[hlm.initial])
+
+
+# ---------------------------------------------------------------- random FrozenLake systems
+
+
+@st.composite
+def frozen_lakes(draw):
+    """A slippery 4x4 FrozenLake (Gymnasium's own random map) as a system file with a model: waypoint regions of
+    1-3 states, subsystems from the start (or a waypoint) to a waypoint (exiting in part of it) or the goal."""
+    from gymnasium.envs.toy_text.frozen_lake import generate_random_map
+
+    desc = generate_random_map(size=4, p=0.8, seed=draw(st.integers(0, 10_000)))
+    flat = "".join(desc)
+    holes = [i for i, ch in enumerate(flat) if ch == "H"]
+    free = [i for i, ch in enumerate(flat) if ch == "F"]
+    goal = flat.index("G")
+    order = draw(st.permutations(free))
+    n_way = draw(st.integers(1, min(2, len(order) // 2)))
+    ways = [sorted(order[2 * k : 2 * k + draw(st.integers(1, 2))]) for k in range(n_way)]
+    regions = {"start": {"states": [0]}, "goal": {"states": [goal]}}
+    if holes:
+        regions["holes"] = {"states": holes}
+    subs, declared = [], {}
+    nodes = ["S", *range(n_way), "G"]
+    for i in nodes[:-1]:
+        for j in nodes[1:]:
+            chain = (i, j) in (("S", 0), (0, "G"))
+            if i == j or not (chain or draw(st.booleans())):
+                continue
+            name = f"c{len(subs)}"
+            entry = "start" if i == "S" else f"w{i}"
+            regions.setdefault(entry, {"states": [0] if i == "S" else ways[i]})
+            if j == "G":
+                exit_, exit_set = "goal", {goal}
+            else:
+                part = draw(st.lists(st.sampled_from(ways[j]), min_size=1, unique=True))
+                exit_, exit_set = f"x{len(subs)}", set(part)
+                regions[exit_] = {"states": sorted(part)}
+                regions.setdefault(f"w{j}", {"states": ways[j]})
+            horizon = draw(st.integers(2, 12))
+            subs.append({"name": name, "entry": entry, "exit": exit_, "horizon": horizon})
+            declared[name] = (set(regions[entry]["states"]), exit_set, horizon)
+    data = {
+        "name": "lake",
+        "env": {"id": "FrozenLake-v1", "kwargs": {"desc": desc, "is_slippery": True}},
+        "model": "toy-text",
+        "delta": draw(st.sampled_from([0.5, 0.7, 0.8, 0.9])),
+        "initial": "start",
+        "target": "goal",
+        **({"failure": "holes"} if holes else {}),
+        "regions": regions,
+        "subsystems": subs,
+    }
+    return data, declared, set(holes), goal
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(frozen_lakes())
+def test_verdicts_are_true_on_frozen_lake_systems(case):
+    from vcrl.backends.tabular import tabular_backend
+    from vcrl.envs.system import make_env, system_from_dict
+
+    data, declared, holes, goal = case
+    system = system_from_dict(data, "lake.yaml")
+    loop, state = run_optimal(tabular_backend(system.mdp, system.spec, "optimal"))
+    env = make_env(data["env"], "lake.yaml")
+    check_verdicts(loop, state, Product.of_toy_text(env, holes, {goal}, declared), system.spec, declared)
 
 
 # ---------------------------------------------------------------- the corridor of the issue
@@ -259,7 +360,7 @@ def test_the_corridor_is_satisfied_where_the_old_rule_claimed_impossibility():
     """A exits facing east; B's entry is the whole cell.  The old rule (caps inf over the declared I_B of
     sigma*_B) claimed "no policy can reach 1 - delta: at most 0.6922"; the product says 0.955 >= 0.9."""
     layout = layout_from_dict(CORRIDOR)
-    p = Product(layout, CORRIDOR_DECLARED)
+    p = Product.of_layout(layout, CORRIDOR_DECLARED)
     best = best_composed(layout, CORRIDOR_DECLARED)
     assert best >= 0.9
     # negative control: the old verdict, from the declared entry sets, is contradicted by the oracle
@@ -267,7 +368,7 @@ def test_the_corridor_is_satisfied_where_the_old_rule_claimed_impossibility():
     old_cap = min(sigma_b[p.index[s]] for s in CORRIDOR_DECLARED["B"][0])
     assert old_cap < 0.9 <= best
     assert layout.subsystem("B").entry == frozenset({(3, 1, 0)})  # where A leaves it
-    _, state = run_optimal(layout)
+    _, state = run_optimal(LabyrinthBackend(layout, trainer="optimal"))
     assert state.status == "satisfied", state.reason
 
 
@@ -288,7 +389,7 @@ def test_not_certifiable_by_theorem1_is_not_called_impossible():
         "B": ({(3, 1, d) for d in FACINGS}, {(5, 1, d) for d in FACINGS}, 4),
     }
     assert best_composed(layout, declared) >= 0.9  # route A then B succeeds often enough
-    _, state = run_optimal(layout)
+    _, state = run_optimal(LabyrinthBackend(layout, trainer="optimal"))
     assert state.status == "infeasible"
     assert state.reason.startswith("not certifiable by Theorem 1 with these entry sets"), state.reason
 
@@ -299,7 +400,7 @@ def test_a_proved_impossibility_is_called_so():
     )
     declared = dict(CORRIDOR_DECLARED, B=(CORRIDOR_DECLARED["B"][0], CORRIDOR_DECLARED["B"][1], 1))
     assert best_composed(layout, declared) < 0.9  # the goal is two cells east: one step cannot reach it
-    _, state = run_optimal(layout)
+    _, state = run_optimal(LabyrinthBackend(layout, trainer="optimal"))
     assert state.reason.startswith("infeasible: no policy can reach 1 - delta"), state.reason
 
 

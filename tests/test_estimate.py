@@ -3,8 +3,10 @@
 The oracle is the binomial tail itself (scipy.stats.binom), not the beta
 quantile the implementation uses.  Coverage is checked three ways: exactly
 (summing the binomial pmf over the k whose bound lies below p), by Monte
-Carlo with a one-sided binomial test, and with real JAX rollouts of a fixed
-policy whose success is known exactly from `subtask_success`.  A Wald bound
+Carlo with a one-sided binomial test, and with the rollouts that certify a
+PPO policy (its table over the model's states, sampled on the model in
+float64, as `PPOTrainer.rollouts` draws them) for a fixed network whose
+success is known exactly from `subtask_success`.  A Wald bound
 serves as a negative control: the same test must reject it.
 """
 
@@ -24,8 +26,7 @@ from vcrl.envs import jax_env as je
 from vcrl.envs.layout import load_layout
 from vcrl.envs.tabular import tabular_model
 from vcrl.learn.ppo import PPO, FunctionalEnv, PPOConfig
-from vcrl.learn.rollout import rollout_counts
-from vcrl.verify import subtask_success
+from vcrl.verify import simulate_subtask, subtask_success
 from vcrl.verify.estimate import (
     Estimate,
     clopper_pearson_lower,
@@ -169,6 +170,18 @@ def _start(row, params):
 ALGO = PPO(FunctionalEnv(je.reset, je.step, je.onehot, _start, n_actions=3), PPOConfig())
 
 
+def rollout_counts(params, starts, n_per_start: int, horizon: int, seed: int, exit_states):
+    """Certificate rollouts of the network `params` (PPOTrainer.rollouts' path): its table over every state's
+    one-hot input, sampled on the model."""
+    st = np.asarray(MDP.states, dtype=np.int32)
+    feats = je.onehot(
+        je.EnvState(*(jnp.asarray(st[:, i]) for i in range(3)), jnp.zeros(len(st), jnp.int32)),
+        je.make_params(LAYOUT, "c0"),
+    )
+    table = ALGO.action_probs(params, feats)
+    return simulate_subtask(MDP, table, starts, exit_states, horizon, n_per_start, np.random.default_rng(seed))
+
+
 @pytest.fixture(scope="module")
 def uniform_params():
     """PPO network parameters whose policy is exactly uniform: the output layer's weights and bias set to 0."""
@@ -196,9 +209,7 @@ def test_coverage_with_real_rollouts(uniform_params):
     assert 0.1 < truth < 0.13
     reps, n, confidence = 200, 100, 0.9
     entry = np.array(sorted(c.entry), dtype=np.int32)
-    succ, steps = rollout_counts(
-        ALGO, uniform_params, je.make_params(LAYOUT, "c0"), np.repeat(entry, reps, axis=0), n, c.horizon, seed=11
-    )
+    succ, steps = rollout_counts(uniform_params, np.repeat(entry, reps, axis=0), n, c.horizon, 11, c.exit)
     assert succ.shape == (reps,) and steps <= reps * n * c.horizon
     # the rollouts are Binomial(n, truth): their total agrees with the exact value
     total, trials = succ.sum(), reps * n
@@ -227,7 +238,7 @@ def test_multi_state_entry_set_targets_the_infimum(uniform_params):
 
     reps, n, confidence = 200, 100, 0.9
     starts = np.tile(np.array(entry, dtype=np.int32), (reps, 1))  # rep r: rows 2r (worst state), 2r + 1
-    succ, _ = rollout_counts(ALGO, uniform_params, je.make_params(LAYOUT, "c0"), starts, n, c.horizon, seed=12)
+    succ, _ = rollout_counts(uniform_params, starts, n, c.horizon, 12, c.exit)
     succ = succ.reshape(reps, 2)
     ours = np.array([estimate_from_counts(s, [n, n], confidence).lower_bound for s in succ])
     pooled = clopper_pearson_lower(succ.sum(axis=1), np.full(reps, 2 * n), confidence)  # the paper's estimate, bounded

@@ -108,21 +108,21 @@ def test_builtin_spec_equals_the_hlm_spec():
 def test_user_layout_file_and_shorthands(tmp_path):
     path = tmp_path / "rooms.yaml"
     data = small()
-    data["subsystems"][1]["entry"] = [[3, 2]]  # a cell: all four directions
-    data["subsystems"][1]["horizon"] = 7
+    data["subsystems"][1]["entry"] = [[3, 2]]  # a cell: all four directions, of which b can only be entered in
+    data["subsystems"][1]["horizon"] = 7  # the one a exits in (vcrl.spec.restrict_entries)
     path.write_text(yaml.safe_dump(data))
     lay = load_layout(path)
     assert lay.source == str(path)
     assert lay.shape == (7, 5)
     assert lay.initial_state == (1, 1, 0)
     assert lay.target == {(5, 2, d) for d in range(4)}
-    assert lay.subsystem("b").entry == {(3, 2, d) for d in range(4)}
+    assert lay.subsystem("b").entry == {(3, 2, 0)}
     assert [c.horizon for c in lay.subsystems] == [20, 7]
     assert lay.task_horizon == 4 * 7 * 5
     spec = lay.spec()
     assert spec.task.initial_state == (1, 1, 0) and spec.task.target == lay.target
     assert spec.names == ("a", "b")
-    assert spec.subsystem("b").entry == {(3, 2, d) for d in range(4)} and spec.subsystem("b").horizon == 7
+    assert spec.subsystem("b").entry == {(3, 2, 0)} and spec.subsystem("b").horizon == 7
     assert spec.subsystem("a").exit == {(3, 2, 0)}
     assert load_layout(lay) is lay
 

@@ -247,7 +247,8 @@ def _check_prism_flags(args) -> None:
 
 
 def _write_certified_prism(args, hlm, values: dict, basis: str) -> None:
-    """The run's certified HLM as PRISM: Storm's Pmax on it is the run's guaranteed success."""
+    """The run's certified HLM as PRISM: Storm's Pmax on it is the run's guaranteed success where entry sets are
+    finite; where they are sampled, it holds for the sampled entry distributions only (`basis` says which)."""
     from vcrl.hlm.prism import to_prism
 
     write_atomic(args.prism, to_prism(hlm, values, parametric=args.parametric, note=f"a run's certified HLM; {basis}"))
@@ -445,9 +446,12 @@ def cmd_transfer(args) -> int:
         elif kind == "transfer_start":
             row = event["row"]
             reused = ", ".join(row["reused_available"]) or "none"
+            before = row["planned_before_steps"]
+            sampled = before.get("holds_for", "every entry state") != "every entry state"
+            what = "the HLM bound for the sampled entry distributions is" if sampled else "the HLM guarantees"
             console.print(
-                f"{event['labyrinth']}: reused from the library: {reused}; before any step the HLM guarantees "
-                f"{row['planned_before_steps']['value']:.4f} on {' -> '.join(row['planned_before_steps']['route']) or '(no route)'}"
+                f"{event['labyrinth']}: reused from the library: {reused}; before any step {what} "
+                f"{before['value']:.4f} on {' -> '.join(before['route']) or '(no route)'}"
             )
         elif kind == "transfer_skip":
             console.print(f"{event['labyrinth']}: done already ({event['row']['status']})")

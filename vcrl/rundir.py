@@ -386,7 +386,7 @@ _SUMMARY = _Fields(
         ),
         "self_check": _OrNull(_SELF_CHECK),
     },
-    {"policy": _OrNull(_Fields({"trainer": _text, "kind": _one_of("sampling", "greedy")}))},
+    {"policy": _OrNull(_Fields({"trainer": _text, "kind": _one_of("sampling", "greedy")}, {"executed": _text}))},
 )
 
 

@@ -334,7 +334,11 @@ class BallBackend:
 
     @property
     def policy(self) -> dict:
-        return {"trainer": "ppo", "kind": "greedy"}
+        return {
+            "trainer": "ppo",
+            "kind": "greedy",
+            "executed": "the network's action in MuJoCo, as every certificate and composite check runs it",
+        }
 
     def config(self) -> dict:
         return {

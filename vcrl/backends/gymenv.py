@@ -229,7 +229,12 @@ class GymBackend:
 
     @property
     def policy(self) -> dict:
-        return {"trainer": self.name, "kind": self.adapter.kind}
+        return {
+            "trainer": self.name,
+            "kind": self.adapter.kind,
+            "executed": "SB3's policy as vcrl samples it (module docstring) in the real environment: every "
+            "estimate, certificate and composite check runs exactly this",
+        }
 
     def config(self) -> dict:
         return {"trainer": self.name, "sb3": dict(self.settings), "policy": self.policy}

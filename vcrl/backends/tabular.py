@@ -39,6 +39,12 @@ from vcrl.verify.estimate import Estimate, estimate_from_counts, split_rollouts
 from vcrl.verify.montecarlo import simulate_composite, simulate_subtask
 
 TRAINERS = BUILTIN_TRAINERS
+#: how a tabular backend's certified policy runs, for summary.json (`policy.executed`)
+EXECUTED = (
+    "its table over the model's states, sampled in float64 (vcrl.verify.montecarlo, vcrl.load_run): every "
+    "estimate, certificate and composite check runs exactly this, so the guarantee is exact for it; JAX's float32 "
+    "sampling only trains"
+)
 
 
 class TabularPPOTrainer(JaxPPOTrainer):
@@ -73,11 +79,11 @@ class TabularPPOTrainer(JaxPPOTrainer):
     def rollouts(
         self, subsystem: str, state, starts: np.ndarray, n_per_start: int, horizon: int, seed: int
     ) -> tuple[np.ndarray, int]:
-        from vcrl.learn.rollout import rollout_counts
-
-        # start rows are model states (scalars, or rows such as (x, y, d)); the JAX env starts from indices
-        rows = np.array([self.mdp.index[int(r) if np.ndim(r) == 0 else tuple(map(int, r))] for r in starts], np.int32)
-        return rollout_counts(self.algo, state.params, self.env_params[subsystem], rows, n_per_start, horizon, seed)
+        """Episodes of the policy's table on the model, sampled in float64: the certified policy itself (the JAX
+        environment's float32 sampling trains, it certifies nothing)."""
+        exit_states = self.spec.subsystem(subsystem).exit
+        table = self.table(subsystem, state)
+        return simulate_subtask(self.mdp, table, starts, exit_states, horizon, n_per_start, np.random.default_rng(seed))
 
 
 def tabular_backend(
@@ -180,8 +186,8 @@ class TabularBackend:
 
     @property
     def policy(self) -> dict:
-        """The certified policy, as summary.json names it: the trainer, and "sampling" or "greedy"."""
-        return {"trainer": self.trainer.name, "kind": self.trainer.kind}
+        """The certified policy, as summary.json names it: the trainer, "sampling" or "greedy", and how it runs."""
+        return {"trainer": self.trainer.name, "kind": self.trainer.kind, "executed": EXECUTED}
 
     def config(self) -> dict:
         section = "model_based" if self.trainer.name == "model-based" else "ppo"

@@ -4,10 +4,12 @@ Stable-Baselines3 algorithm on the real MiniGrid env, and an oracle.
 `PPOTrainer` trains one PPO policy per subsystem on the functional JAX
 environment of the layout (`vcrl.envs.jax_env`), with the network input
 chosen by `observation`; its policy table applies the network to every
-tabular state's input (float32 probabilities, renormalised in float64).  The
-executed sampler draws from those float32 probabilities and a float32 slip
-CDF, so it differs from the verified table by float32 rounding (of the order
-of 1e-6 in total variation per step; README, "What exact covers").  `OracleTrainer` (`--trainer optimal`) charges the
+tabular state's input (float32 probabilities, renormalised in float64).  That
+table is the certified policy: every rollout that estimates or certifies it
+samples the table on the tabular model in float64 (`vcrl.verify.montecarlo`,
+as vcrl.load_run's policies do), never the JAX environment's float32 slip
+CDF and float32 action sampler, which only train (README, "What exact
+covers").  `OracleTrainer` (`--trainer optimal`) charges the
 steps it is asked for and returns a deterministic policy greedy in the
 finite-horizon value iteration of the tabular model (`vcrl.verify`).
 `SB3LabyrinthTrainer` (`--trainer sb3:PPO`, `sb3:A2C`, `sb3:DQN`, ...) trains
@@ -252,9 +254,11 @@ class PPOTrainer(JaxPPOTrainer):
     def rollouts(
         self, subsystem: str, state, starts: np.ndarray, n_per_start: int, horizon: int, seed: int
     ) -> tuple[np.ndarray, int]:
-        from vcrl.learn.rollout import rollout_counts
-
-        return rollout_counts(self.algo, state.params, self.env_params[subsystem], starts, n_per_start, horizon, seed)
+        """Episodes of the policy's table on the tabular model, sampled in float64: the certified policy itself
+        (the JAX environment's float32 sampling trains, it certifies nothing)."""
+        exit_states = self.layout.subsystem(subsystem).exit
+        table = self.table(subsystem, state)
+        return simulate_subtask(self.mdp, table, starts, exit_states, horizon, n_per_start, np.random.default_rng(seed))
 
 
 class LocalPPOTrainer(JaxPPOTrainer):
@@ -316,13 +320,12 @@ class LocalPPOTrainer(JaxPPOTrainer):
     def rollouts(
         self, subsystem: str, state, starts: np.ndarray, n_per_start: int, horizon: int, seed: int
     ) -> tuple[np.ndarray, int]:
-        """Episodes in the room's local model from the local states of `starts` (labyrinth states)."""
-        from vcrl.learn.rollout import rollout_counts
-
+        """Episodes of the policy's local table in the room's local model from the local states of `starts`
+        (labyrinth states), sampled in float64 like every certificate's rollouts."""
         m = self.local[subsystem]
-        rows = [m.mdp.index[s] for s in m.local_starts(starts)]
-        return rollout_counts(
-            self.algo, state.params, self.env_params[subsystem], np.array(rows, np.int32), n_per_start, horizon, seed
+        rng = np.random.default_rng(seed)
+        return simulate_subtask(
+            m.mdp, self.local_table(subsystem, state), m.local_starts(starts), m.exit, horizon, n_per_start, rng
         )
 
 

@@ -394,7 +394,7 @@ class ICRL:
         ceilings = bounded.capability_ceilings() if bounded is not None and self.config.capability_bounds else None
         ceiling_value = None if ceilings is None else max_reach(hlm, hlm.params(ceilings)).value
         if ceilings is not None and ceiling_value is not None and ceiling_value < required - _PROOF_SLACK:
-            routes = explain_infeasible(hlm, hlm.params(ceilings), required)
+            proof = explain_infeasible(hlm, hlm.params(ceilings), required)
             shown = [
                 f"{'-'.join(r.path)} at most {r.max_success:.10g}"
                 + (
@@ -406,7 +406,7 @@ class ICRL:
                     if r.blocking
                     else ""
                 )
-                for r in routes.routes
+                for r in proof.routes
             ]
             what = "; ".join(shown) if shown else "no route has a subsystem that can succeed"
             return (

@@ -410,7 +410,7 @@ def run_transfer(
 ) -> dict:
     """Solve the sequence's labyrinths in order in `out` (resuming whatever is there); returns transfer.json."""
     from vcrl import experiment
-    from vcrl.icrl import ICRL, planned
+    from vcrl.icrl import ICRL, Capability, planned
 
     emit = on_event or (lambda event: None)
     record = _read_record(out)
@@ -453,6 +453,7 @@ def run_transfer(
             for name, reason in refused.items():
                 emit({"event": "transfer_refused", "labyrinth": label, "subsystem": name, "reason": reason})
             _, plan = planned(backend.spec, state)
+            finite = Capability.FINITE_ENTRY in backend.capabilities
             row = {
                 "labyrinth": label,
                 "file": str(path),
@@ -466,6 +467,9 @@ def run_transfer(
                     "environment_steps": 0,
                     # the paper's prediction: the library's point estimates along the planned route
                     "predicted": float(np.prod([state.subsystems[n].estimate for n in plan.path])),
+                    # sampled entry regions (the ball): library bounds of the local models under the sampled entry
+                    # distributions, so this HLM value holds for those distributions only, not Theorem 1's infimum
+                    "holds_for": "every entry state" if finite else "the sampled entry distributions only",
                 },
             }
             rows[k - 1 : k] = [row]
