@@ -16,6 +16,9 @@ the HLM bound as conditional on the sampled entry distributions.
   the meta-policy picks a subsystem from the HLM class of the region reached,
   which runs until an exit region, a failure or T_c.
 
+Outcomes are `SubsystemEnv`'s, where failure wins: a failure-region state
+fails even inside an exit region or the target, reached or started on.
+
 The policy that runs is the one certified: actions are drawn from SB3's
 categorical distribution for PPO and A2C, and are DQN's greedy ones
 (`action_probs`), with vcrl's own seeded generator; Box actions come from
@@ -122,12 +125,17 @@ class GymBackend:
         nxt, steps = 0, 0
 
         def follow(ep: int, inner, out) -> Any:
-            """Follow exits until an episode ends (returns None) or a subsystem has to act (returns obs)."""
+            """Follow exits until an episode ends (returns None) or a subsystem has to act (returns obs); a
+            subsystem started on a failure state has failed at once (failure wins over its exit set)."""
             while not isinstance(out, bool):
                 obs, info = out
-                if info.get("vcrl_outcome") != "exit":
+                outcome = info.get("vcrl_outcome")
+                if outcome == "failure":
+                    out = False
+                elif outcome != "exit":
                     return obs
-                out = on_exit(ep, inner, info["vcrl_region"])
+                else:
+                    out = on_exit(ep, inner, info["vcrl_region"])
             success[ep] = out
             return None
 
@@ -211,7 +219,9 @@ class GymBackend:
             return envs[id(inner)].reset(options={"vcrl_continue": True})
 
         def start(env, inner, ep, s):
-            env.reset(seed=s, options={"vcrl_initial": True})
+            _, info = env.reset(seed=s, options={"vcrl_initial": True})
+            if info.get("vcrl_outcome") == "failure":  # the initial state is a failure state: failed at once
+                return False
             return decide(ep, inner, self.spec.task.initial_state)
 
         ok, steps = self._lockstep(n_rollouts, seed, start, decide, lambda inner: states.get(inner.subsystem))

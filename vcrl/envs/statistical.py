@@ -6,7 +6,9 @@ verified from rollouts; the task's states are the *region names*, so the
 HLM (Section 4.1) is built on them and composability is declared by name
 (F_i is inside I_j when I_j lists F_i's region).  What names cannot say is
 checked geometrically for data regions: an exit region must not meet an
-entry region or the target that it is not named as (`overlaps`).
+entry region or the target that it is not named as (`overlaps`).  The
+`failure` region may meet anything: failure wins, so its states fail even
+inside an exit region or the target (`vcrl.envs.subsystem_env`).
 
     name: dynamic-obstacles
     env: {id: MiniGrid-Dynamic-Obstacles-5x5-v0, seed: 0}

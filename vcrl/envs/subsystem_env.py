@@ -12,12 +12,20 @@ named regions (`vcrl.envs.regions`):
   uniformly from the data region and written by the system's state setter
   (`sample`).  The state reached is checked against the region; a reset that
   misses it raises `RegionError` naming the subsystem and the region.
-- `step` ends the episode with reward 1 when the state enters an exit region
-  (`info["vcrl_outcome"] == "exit"`, `info["vcrl_region"]` names it), with
-  reward 0 on a failure-region state or any termination of the environment
-  itself (`"failure"`), and truncates after T_c steps or at the
-  environment's own truncation (`"timeout"`).  The reward is the success
-  indicator, so an optimal policy for it maximises the (discounted) success.
+- `step` ends the episode with reward 0 on a failure-region state
+  (`info["vcrl_outcome"] == "failure"`), else with reward 1 when the state
+  enters an exit region (`"exit"`, `info["vcrl_region"]` names it), else with
+  reward 0 on any termination of the environment itself (`"failure"`), and
+  truncates after T_c steps or at the environment's own truncation
+  (`"timeout"`).  The reward is the success indicator, so an optimal policy
+  for it maximises the (discounted) success.
+- Failure wins, as lava does in every vcrl backend: a state in the failure
+  region fails even when it lies in an exit region or the target, whether a
+  step reaches it or a subsystem starts on it; an exit state beats the
+  environment's plain termination (FrozenLake's goal is a success).  A reset
+  whose state already decides the episode (failure, or the exit set) says so
+  in its info, and the next `step` ends the episode with that outcome
+  without stepping the environment.
 - `reset(options={"vcrl_continue": True})` starts the current `subsystem`
   from the state the previous one left (the composed system: no reset of the
   environment).  `options={"vcrl_initial": True}` resets into the task's
@@ -157,6 +165,7 @@ class SubsystemEnv(gym.Wrapper):
         self._rng = np.random.default_rng(0)
         self._obs: Any = None
         self._t = 0
+        self._decided: dict[str, Any] | None = None  # the outcome a reset already decided (see `reset`)
 
     @property
     def current(self) -> RegionSubsystem:
@@ -175,6 +184,18 @@ class SubsystemEnv(gym.Wrapper):
         """The first of the named regions holding the current state (None if none does)."""
         s = self.state(obs)
         return next((n for n in names if self.task.regions[n].contains(s)), None)
+
+    def outcome(self, obs: Any = None) -> dict[str, Any] | None:
+        """What the state decides for the current subsystem: failure (the failure region, which wins over every
+        exit), exit (`vcrl_region` names the exit region) or nothing (None)."""
+        c = self.current
+        try:
+            if self.task.failure is not None and self.task.regions[self.task.failure].contains(self.state(obs)):
+                return {"vcrl_outcome": "failure"}
+            reached = self.region_of(c.exit, obs)
+        except RegionError as exc:
+            raise RegionError(f"subsystem {c.name!r}: {exc}") from None
+        return None if reached is None else {"vcrl_outcome": "exit", "vcrl_region": reached}
 
     def enter(self, region: str, seed: int | None = None) -> Any:
         """Reset the environment into a state of `region`; raise RegionError if it lands outside."""
@@ -222,28 +243,23 @@ class SubsystemEnv(gym.Wrapper):
             except RegionError as exc:
                 raise RegionError(f"{what}: {exc}") from None
         self._obs, self._t = obs, 0
-        try:
-            reached = self.region_of(self.current.exit, obs)
-        except RegionError as exc:
-            raise RegionError(f"subsystem {self.subsystem!r}: {exc}") from None
-        if reached is not None:  # started inside the exit set: succeeded at once
-            info |= {"vcrl_outcome": "exit", "vcrl_region": reached}
-        return obs, info
+        # started on a failure state: failed at once; inside the exit set (and not failed): succeeded at once
+        self._decided = self.outcome(obs)
+        return obs, info | (self._decided or {})
 
     def step(self, action):
+        if self._decided is not None:  # the reset decided the episode: end it so, the environment untouched
+            decided, self._decided = self._decided, None
+            return self._obs, float(decided["vcrl_outcome"] == "exit"), True, False, dict(decided)
         obs, _, terminated, truncated, info = self.env.step(action)
         self._obs, self._t = obs, self._t + 1
         c = self.current
-        try:
-            reached = self.region_of(c.exit, obs)
-            failed = self.task.failure is not None and self.task.regions[self.task.failure].contains(self.state(obs))
-        except RegionError as exc:
-            raise RegionError(f"subsystem {c.name!r}: {exc}") from None
+        decided = self.outcome(obs)
         info = dict(info)
-        if reached is not None:
-            info |= {"vcrl_outcome": "exit", "vcrl_region": reached}
-            return obs, 1.0, True, False, info
-        if failed or terminated:
+        if decided is not None:
+            info |= decided
+            return obs, float(decided["vcrl_outcome"] == "exit"), True, False, info
+        if terminated:  # the environment's own termination outside every exit region
             info["vcrl_outcome"] = "failure"
             return obs, 0.0, True, False, info
         if truncated or self._t >= c.horizon:

@@ -5,6 +5,8 @@ state; the subsystem runs until it first reaches its own exit set (a new
 decision), exhausts its horizon (failure) or enters an absorbing (lava)
 state (failure); completing a subsystem whose exit set is F_targ is success.
 A meta-policy row that sums to less than 1 stops (fails) with the rest.
+Lava wins (`vcrl.verify.subtask`): an absorbing state fails even in an exit
+set or the target, and so does a run whose initial state is one.
 Each subsystem's exit distribution comes from one finite-horizon DP
 (`vcrl.verify.subtask`); a linear system over decision states resolves HLM
 cycles exactly.
@@ -54,7 +56,8 @@ def _layout(mdp: TabularMDP, hlm: HLM) -> _Layout:
     if unknown:
         raise KeyError(f"the spec names states that are not in the MDP: {sorted(map(repr, unknown))[:5]}")
     s0 = spec.task.initial_state
-    decisions = [s0] if s0 not in spec.task.target else []
+    # an initial target state is success at once, unless it is lava (lava wins: it fails at once, value 0)
+    decisions = [s0] if s0 not in spec.task.target or mdp.absorbing[mdp.index[s0]] else []
     for c in spec.subsystems:
         for e in sorted(c.exit, key=mdp.index.__getitem__):
             h = hlm.class_of(e)
@@ -257,7 +260,7 @@ class CompositeResult:
 
     `decision_values[i]` is P(reach F_targ | a decision is due at decisions[i]);
     decisions[0] is the initial state, so `value == decision_values[0]` unless
-    the initial state is already a target state (value 1). `subtasks` holds
+    the initial state is already a target state off lava (value 1). `subtasks` holds
     sigma_c for each subsystem the meta-policy runs.
     """
 

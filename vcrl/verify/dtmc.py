@@ -2,6 +2,8 @@
 
 Nodes are (env state, active subsystem, steps left), decisions and two sinks;
 solving the chain checks `vcrl.verify.composite` by an independent route.
+Lava wins, as there: an absorbing state fails even in an exit set or the
+target, the initial state included.
 """
 
 from __future__ import annotations
@@ -199,7 +201,8 @@ def induced_dtmc(
 
     size = len(env)
     m = sp.coo_matrix((vals, (rows, cols)), shape=(size, size)).tocsr()  # sums duplicates
-    initial = goal if target_mask[mdp.index[spec.task.initial_state]] else int(decision_node[layout.decision_index[0]])
+    s0 = mdp.index[spec.task.initial_state]  # a target state succeeds at once, unless it is lava (lava wins)
+    initial = goal if target_mask[s0] and not lava[s0] else int(decision_node[layout.decision_index[0]])
     # Keep what the initial node reaches (plus both sinks), renumbered in order.
     reach = np.zeros(size, bool)
     reach[breadth_first_order(m, initial, directed=True, return_predecessors=False)] = True

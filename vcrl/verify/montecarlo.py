@@ -4,10 +4,12 @@ Semantics are those of the exact computations (`vcrl.verify.subtask`,
 `vcrl.verify.composite`): a subsystem's policy runs until it first reaches its
 exit set (success, or for the composition a new decision, or success if that
 set is F_targ), enters an absorbing (lava) state or uses up its horizon (both
-failures); at a decision state the meta-policy picks a subsystem from the
-state's HLM class. Runs advance in lockstep, vectorised (all runs of the
-composition; the runs from one start state of a subsystem); actions and
-outcomes are drawn by `vcrl.verify.sampling.sample_categorical`.
+failures). Lava wins: an absorbing state fails even in an exit set or the
+target, and a run started on one (a subsystem's, or the composition's
+initial state) fails at once. At a decision state the meta-policy picks a
+subsystem from the state's HLM class. Runs advance in lockstep, vectorised
+(all runs of the composition; the runs from one start state of a subsystem);
+actions and outcomes are drawn by `vcrl.verify.sampling.sample_categorical`.
 """
 
 from __future__ import annotations
@@ -136,6 +138,8 @@ def simulate_composite(
         if (~tgt).any():
             decide(idx[~tgt])
 
+    if mdp.absorbing[mdp.index[hlm.spec.task.initial_state]]:  # lava: every run fails at once, target or not
+        return 0, 0
     decide(np.arange(n_rollouts))
     while True:
         idx = np.flatnonzero(status == 0)
