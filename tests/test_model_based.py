@@ -180,7 +180,7 @@ def test_cli_run_certifies_and_records(tmp_path):
     assert rc == 0, err
     summary = json.loads(stdout)
     assert summary["status"] == "satisfied"
-    assert summary["policy"] == {"trainer": "model-based", "kind": "greedy"}
+    assert {k: summary["policy"][k] for k in ("trainer", "kind")} == {"trainer": "model-based", "kind": "greedy"}
     config = (out / "config.yaml").read_text()
     assert "model_based:" in config and "batch: 128" in config and "penalty: 0.03" in config
 

@@ -122,7 +122,8 @@ def test_sb3_ppo_run_is_satisfied_and_recorded(ppo_run):
     assert s == printed
     validate(s, "summary")
     assert s["status"] == "satisfied", s["reason"]
-    assert s["policy"] == {"trainer": "sb3:PPO", "kind": "sampling"}
+    assert {k: s["policy"][k] for k in ("trainer", "kind")} == {"trainer": "sb3:PPO", "kind": "sampling"}
+    assert "sampled in float64" in s["policy"]["executed"]  # the table, as every certificate runs it
     assert tuple(s["path"]) == ("door", "goal")  # the example's only route
     # single-state entry and exit sets: the route's exact success is the product of its subsystems'
     assert s["exact_success"] == pytest.approx(s["subsystems"]["door"]["exact"] * s["subsystems"]["goal"]["exact"])
@@ -289,7 +290,8 @@ def test_dqn_certifies_its_greedy_policy(dqn_run):
 
     out, s = dqn_run
     assert s["status"] == "budget_exhausted" and s["total_steps"] == 2000
-    assert s["policy"] == {"trainer": "sb3:DQN", "kind": "greedy"} and POLICY_KINDS["sb3:DQN"] == "greedy"
+    assert {k: s["policy"][k] for k in ("trainer", "kind")} == {"trainer": "sb3:DQN", "kind": "greedy"}
+    assert POLICY_KINDS["sb3:DQN"] == "greedy"
     run = vcrl.load_run(out)
     env = LabyrinthEnv(LAYOUT, "door", observation="index")
     n = len(LAYOUT.states)

@@ -368,7 +368,8 @@ def test_dynamic_obstacles_runs_end_to_end(tmp_path):
     summary = json.loads(stdout)
     assert summary["status"] in ("budget_exhausted", "infeasible")
     assert summary["total_steps"] == 3072
-    assert summary["policy"] == {"trainer": "sb3:PPO", "kind": "sampling"}
+    assert {k: summary["policy"][k] for k in ("trainer", "kind")} == {"trainer": "sb3:PPO", "kind": "sampling"}
+    assert "real environment" in summary["policy"]["executed"]
     assert summary["exact_success"] is None and summary["confidence"] == 0.95
     assert summary["guarantee"].startswith("no statistical guarantee")
     config = (out / "config.yaml").read_text()
