@@ -382,7 +382,7 @@ def check_run(
         for k in ("estimate", "lower_bound", "steps", "capped"):
             assert s["subsystems"][n][k] == last["subsystems"][n][k], (n, k)
         assert s["subsystems"][n]["requirement"] == last["requirements"][n]
-    if s["status"] == "satisfied":
+    if s["status"] in ("satisfied", "contradicted"):  # contradicted: reached 1 - delta, refuted by the rollouts
         assert s["guaranteed_success"] >= 1 - delta - TOL
         assert s["exact_success"] is None or s["exact_success"] >= 1 - delta - TOL
     else:

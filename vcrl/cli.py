@@ -176,9 +176,12 @@ def _print_summary(console, out: dict, rundir) -> None:
     console.print(table)
     emp = out["empirical_success"] or {}
     console.print(f"route: {' -> '.join(out['path']) or '(none)'}   status: {out['status']} ({out['reason']})")
+    if out["status"] == "contradicted":  # loudly: the guarantee holds for a model that is not the system
+        console.print("[bold red]warning[/]: the guarantee below is contradicted by the empirical check")
     console.print(
         f"guaranteed success {out['guaranteed_success']:.4f}  (required {1 - out['delta']:.4f}; "
         + ("exact for the tabular model" if out["confidence"] is None else f"with confidence {out['confidence']:g}")
+        + ("; the model checked against the environment" if out.get("fidelity") else "")
         + ")\n"
         f"predicted success  {out['predicted_success']:.4f}  (the paper's point estimate)\n"
         f"exact success      {fmt(out['exact_success'])}\n"

@@ -229,6 +229,8 @@ def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trai
         "ppo": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(ppo).items()},
         **({"sb3": sb3} if sb3 is not None else {}),
         **({"model_based": model_based} if model_based is not None else {}),
+        # a model system: how its model was checked against the environment (vcrl.envs.fidelity)
+        **({"fidelity": system.fidelity_settings.to_dict()} if system is not None and system.fidelity_settings else {}),
         # every resolved value: the task's delta and the default budget are written out, not left null
         "loop": asdict(icrl)
         | {"delta": icrl.delta if icrl.delta is not None else default_delta, "budget": icrl.total_budget},
@@ -354,7 +356,7 @@ def build(config: dict):
         from vcrl.backends.tabular import tabular_backend
         from vcrl.envs.system import system_from_text
 
-        system = system_from_text(config["layout"]["text"], config["layout"]["source"])
+        system = system_from_text(config["layout"]["text"], config["layout"]["source"], fidelity=config.get("fidelity"))
         if (config.get("env") or {}).get("observation", "index") != "index":
             raise ConfigError("a system's policies observe the model's state index: env observation must be index")
         if not system.exact:
@@ -366,8 +368,10 @@ def build(config: dict):
                 raise ConfigError(f"{system.source} has no model: it trains with sb3:ALGORITHM")
             return GymBackend(system, algorithm, config.get("sb3")), ICRLConfig(**config["loop"])
         assert system.mdp is not None
-        backend = tabular_backend(system.mdp, system.spec, config["trainer"], ppo, config.get("model_based"))
-        return backend, ICRLConfig(**config["loop"])
+        from vcrl.backends.system import SystemBackend  # rollouts in the real environment, not the model
+
+        trainer = tabular_backend(system.mdp, system.spec, config["trainer"], ppo, config.get("model_based")).trainer
+        return SystemBackend(system, trainer), ICRLConfig(**config["loop"])
     lay = layout_from_dict(yamlio.load(config["layout"]["text"]), source=config["layout"]["source"])
     backend = LabyrinthBackend(
         lay,
@@ -422,7 +426,7 @@ def described_spec(config: dict):
     if config["layout"].get("kind") == "system":
         from vcrl.envs.system import system_from_text
 
-        return system_from_text(text, source).spec
+        return system_from_text(text, source, check=False).spec  # the spec alone: no fidelity check
     return layout_from_dict(yamlio.load(text), source=source).spec()
 
 
@@ -494,6 +498,13 @@ def finish(loop: ICRL, state: LoopState, rundir: RunDir) -> dict:
     exact = Capability.EXACT in loop.backend.capabilities
     policy = loop.backend.policy  # the certified policy: its trainer and kind
     out = stamp(summary(state, loop.config, loop.spec, loop.delta, exact, policy=policy))
+    fidelity = getattr(loop.backend, "fidelity", None)
+    if fidelity is not None:  # a model system: what its model was checked against the environment with
+        from vcrl.envs.fidelity import describe
+
+        out["fidelity"] = dict(fidelity)
+        if exact:
+            out["guarantee"] += "; the model was " + describe(fidelity)
     from vcrl.backends.ball import BallBackend
 
     if isinstance(loop.backend, BallBackend):  # the report draws the final composite's trajectories on the map

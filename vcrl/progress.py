@@ -73,6 +73,12 @@ def event_line(ev: dict) -> str | None:
             f"{'passed' if a['passed'] else 'failed'}, certified {a['value']:.4f} from "
             f"{a['steps']:,} fresh rollout steps (alpha {a['alpha']:.3g}, {a['alpha_spent']:.3g} spent)"
         )
+    if kind == "contradicted":
+        return (
+            f"[bold red]warning[/]: the empirical check contradicts the guarantee: {ev['successes']} of "
+            f"{ev['rollouts']} composite rollouts succeeded, at most {ev['upper']:.4f} with confidence "
+            f"{ev['confidence']:.10g}, below the guaranteed {ev['guaranteed']:.4f}"
+        )
     if kind == "end":
         return f"[bold]ended {ev['status']}[/] after {ev['iteration']} iterations: {ev['reason']}"
     return None

@@ -40,6 +40,7 @@ import yaml
 
 from vcrl import __version__, jsonio, yamlio
 from vcrl.atomic import write_atomic
+from vcrl.icrl.loop import STATUSES
 from vcrl.icrl.schedule import SCHEDULES
 from vcrl.trainer_names import BUILTIN_TRAINERS
 
@@ -238,7 +239,20 @@ _PROB_OR_NULL = _OrNull(_PROB)
 _CONFIDENCE = _number(0.0, 1.0, open_ends=True)
 _ROUTE = _List(_text)
 _SELF_CHECK = _Fields({"bounds": _COUNT, "violations": _COUNT})
-_EMPIRICAL = _Fields({"mean": _PROB, "lower": _PROB, "upper": _PROB, "rollouts": _POSITIVE})
+_EMPIRICAL = _Fields({"mean": _PROB, "lower": _PROB, "upper": _PROB, "rollouts": _POSITIVE}, {"successes": _COUNT})
+#: The loop's last look before `satisfied`: the guarantee against the empirical check's upper bound
+_CONTRADICTION = _Fields(
+    {
+        "guaranteed": _PROB,
+        "successes": _COUNT,
+        "rollouts": _POSITIVE,
+        "upper": _PROB,
+        "confidence": _CONFIDENCE,
+        "contradicted": _boolean,
+        "fresh": _boolean,
+    },
+    then=_counts_fit("successes", "rollouts"),
+)
 _SUBSYSTEM: dict[str, Check] = {
     "steps": _COUNT,
     "capped": _boolean,
@@ -324,7 +338,12 @@ _ITERATION = _Fields(
         "planned_success": _PROB,
         "certifications": _List(_ATTEMPT),
     },
-    {"guaranteed_route": _ROUTE, "caps": _one_of("soft", "hard"), "batch": _Mapping(_COUNT)},
+    {
+        "guaranteed_route": _ROUTE,
+        "caps": _one_of("soft", "hard"),
+        "batch": _Mapping(_COUNT),
+        "contradiction_check": _CONTRADICTION,
+    },
 )
 _STATE = _Fields(
     {
@@ -333,7 +352,7 @@ _STATE = _Fields(
         "estimation_steps": _COUNT,
         "subsystems": _Mapping(_Fields(_SUBSYSTEM, {"curve": _List(_PROB)})),
         "history": _List(_ITERATION),
-        "status": _OrNull(_one_of("satisfied", "infeasible", "budget_exhausted")),
+        "status": _OrNull(_one_of(*STATUSES)),
         "reason": _OrNull(_string),
         "elapsed_s": _number(0.0),
         "attempts": _COUNT,
@@ -347,7 +366,7 @@ _STATE = _Fields(
 )
 _SUMMARY = _Fields(
     {
-        "status": _one_of("satisfied", "infeasible", "budget_exhausted"),
+        "status": _one_of(*STATUSES),
         "reason": _text,
         "seed": _COUNT,
         "iterations": _COUNT,
@@ -386,7 +405,11 @@ _SUMMARY = _Fields(
         ),
         "self_check": _OrNull(_SELF_CHECK),
     },
-    {"policy": _OrNull(_Fields({"trainer": _text, "kind": _one_of("sampling", "greedy")}))},
+    {
+        "policy": _OrNull(_Fields({"trainer": _text, "kind": _one_of("sampling", "greedy")})),
+        "contradiction_check": _OrNull(_CONTRADICTION),
+        "fidelity": _Mapping(),  # a model system's fidelity report (vcrl.envs.fidelity)
+    },
 )
 
 
@@ -442,6 +465,7 @@ _CONFIG = _Fields(
     {
         "sb3": _Mapping(),  # an sb3:ALGORITHM trainer's hyperparameters: checked where the run is rebuilt
         "model_based": _Mapping(),  # the model-based trainer's settings: checked where the run is rebuilt
+        "fidelity": _Mapping(),  # a model system's fidelity check settings: checked where the run is rebuilt
     },
 )
 

@@ -159,3 +159,9 @@ class SlipWrapper(gymnasium.Wrapper):
         executed = self.executed_action(int(action))
         obs, reward, terminated, truncated, info = self.env.step(executed)
         return obs, reward, terminated, truncated, {**info, "executed_action": executed}
+
+
+def terminal_mask(env: Any, states: tuple) -> np.ndarray:
+    """Which of `states` ((x, y, d), as `minigrid_model` lists them) end MiniGrid's episode: lava and goal cells."""
+    _, lava, goal = _cells(_grid_of(env))
+    return np.array([(x, y) in lava or (x, y) in goal for x, y, _ in states], dtype=bool)

@@ -31,14 +31,35 @@ with vcrl's `slip: {probability, convention}`; lava is absorbing).  Region kinds
 (MiniGrid: [x, y] for its four directions), `predicate` (an import path).
 Every region is a finite set of the model's states, so composability and
 the target are checked on sets (`vcrl.spec.validate`).  A file without
-`model` is a statistical system: regions on the environment's states, no
-model, verification from rollouts (`vcrl.envs.statistical`).  Every problem raises
-`SystemFileError` with one line naming the file and the part at fault.
+`model` (or with `model: none`) is a statistical system: regions on the
+environment's states, no model, verification from rollouts
+(`vcrl.envs.statistical`).  Every problem raises `SystemFileError` with one
+line naming the file and the part at fault.
+
+The model is not trusted: when the file loads, it is checked against the
+environment (`vcrl.envs.fidelity`): `env.step` from every state-action pair
+the subsystems can reach, a stated number of draws each, and random
+trajectories for dynamics that depend on history, every observed transition
+held against the model (probability 0 refuses at once; outcome frequencies
+by exact binomial tests at a Bonferroni-split alpha).  A disagreement is
+refused with one line naming the first pair that disagrees; `model: none`
+then runs the system statistically.  The settings, optional:
+
+    fidelity: {draws: 100, deterministic_draws: 1, episodes: 20, steps: 100, alpha: 1.0e-6}   # the defaults
+
+are recorded in the run's config.yaml, and the check's report (pairs,
+draws, tests, resolution, trajectory steps) in summary.json.  The real
+environment of a MiniGrid system is MiniGrid with vcrl's slip applied to the
+chosen action (MiniGrid has none of its own; `SlipWrapper`).  A run's
+empirical checks then run in the real environment, never in the model
+(`vcrl.backends.system`), and a run whose final check contradicts its
+guarantee ends `contradicted` (`vcrl.icrl.loop`).
 """
 
 from __future__ import annotations
 
 import importlib
+import json
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -48,17 +69,24 @@ import numpy as np
 import yaml
 
 from vcrl import yamlio
+from vcrl.envs.fidelity import FidelityError, FidelitySettings, check_fidelity
 from vcrl.envs.subsystem_env import RegionTask
 from vcrl.fields import check_keys
 from vcrl.mdp import TabularMDP
 from vcrl.spec import Spec, SpecError, Subsystem, Task, as_state, validate
 
 MODELS = ("toy-text", "minigrid")
-_TOP = {"name", "description", "env", "model", "slip", "delta", "horizon", "initial", "target", "failure"}
+NO_MODEL = "none"  # `model: none`: a statistical system, as if `model` were left out
+_TOP = {"name", "description", "env", "model", "slip", "delta", "horizon", "initial", "target", "failure", "fidelity"}
 _TOP |= {"regions", "subsystems", "observation", "state", "set_state"}
 _ENV = {"id", "factory", "kwargs", "seed"}
 _REGION_KINDS = ("states", "cells", "predicate")
 _SUBSYSTEM = {"name", "entry", "exit", "horizon"}
+
+
+#: Fidelity reports of the system files checked in this process (`vcrl run` loads its file twice: to resolve
+#: the configuration, then to build the backend), by (source, file contents, settings)
+_CHECKED: dict[tuple, dict] = {}
 
 
 class SystemFileError(SpecError):
@@ -79,6 +107,10 @@ class System:
     slip: Mapping[str, Any] | None = None
     task: RegionTask | None = field(default=None, repr=False)
     observation: tuple = ()  # the policy's observation wrappers: ((callable, kwargs), ...)
+    terminal: np.ndarray | None = field(default=None, repr=False)  # model states where the real episode ends
+    fidelity: Mapping[str, Any] | None = None  # the fidelity check's report (vcrl.envs.fidelity), None unchecked
+    fidelity_settings: FidelitySettings | None = None  # how the model is checked (model systems)
+    seed: int = 0  # the env's reset seed
 
     @property
     def exact(self) -> bool:
@@ -104,14 +136,17 @@ def load_system(path: str | Path) -> System:
     return system_from_text(text, str(path))
 
 
-def system_from_text(text: str, source: str, delta: float | None = None) -> System:
+def system_from_text(
+    text: str, source: str, delta: float | None = None, fidelity: Mapping | None = None, check: bool = True
+) -> System:
+    """The system of a system file's text (`system_from_dict`)."""
     try:
         data = yamlio.load(text)
     except yaml.YAMLError as exc:
         raise SystemFileError(f"{source}: not valid YAML at {yamlio.describe(exc)}") from None
     if not isinstance(data, Mapping):
         raise SystemFileError(f"{source}: a system file is a mapping with env, regions and subsystems")
-    return system_from_dict(data, source, delta)
+    return system_from_dict(data, source, delta, fidelity, check)
 
 
 def _keys(data: Any, known: set[str], what: str, source: str) -> Mapping:
@@ -210,8 +245,11 @@ def _region(name: str, spec: Any, states: tuple, source: str) -> frozenset:
     return frozenset(chosen)
 
 
-def _build_model(model: str, env: Any, data: Mapping, regions: Mapping[str, Any], source: str) -> TabularMDP:
-    """The tabular model, with the failure region's states absorbing."""
+def _build_model(
+    model: str, env: Any, data: Mapping, regions: Mapping[str, Any], source: str
+) -> tuple[TabularMDP, np.ndarray]:
+    """The tabular model, with the failure region's states absorbing, and its terminal states (the real
+    episode ends on entering them)."""
     failure = data.get("failure")
     if model == "toy-text":
         from vcrl.envs.toytext import ModelError, toy_text_model
@@ -228,32 +266,44 @@ def _build_model(model: str, env: Any, data: Mapping, regions: Mapping[str, Any]
             )
         absorbing = np.zeros(mdp.n_states, dtype=bool)
         absorbing[bad] = True
-        return replace(mdp, absorbing=absorbing)
+        return replace(mdp, absorbing=absorbing), terminal
     if failure is not None:
         raise SystemFileError(f"{source}: `failure` is for toy-text models; MiniGrid's lava is absorbing already")
-    from vcrl.envs.minigrid_model import minigrid_model
+    from vcrl.envs.minigrid_model import minigrid_model, terminal_mask
 
     slip = _keys(data.get("slip") or {}, {"probability", "convention"}, "slip keys", source)
     try:
-        return minigrid_model(env, float(slip.get("probability", 0.0)), str(slip.get("convention", "paper")))
+        mdp = minigrid_model(env, float(slip.get("probability", 0.0)), str(slip.get("convention", "paper")))
+        return mdp, terminal_mask(env, mdp.states)
     except ValueError as exc:
         raise SystemFileError(f"{source}: {exc}") from None
 
 
-def system_from_dict(data: Mapping, source: str, delta: float | None = None) -> System:
+def system_from_dict(
+    data: Mapping, source: str, delta: float | None = None, fidelity: Mapping | None = None, check: bool = True
+) -> System:
+    """The system a system file describes.  A model system's model is checked against the environment
+    (`vcrl.envs.fidelity`) with the file's `fidelity` settings, or `fidelity` (a run's recorded ones) where
+    given; `check=False` skips the check (for callers that only read the spec)."""
     data = _keys(data, _TOP, "system file keys", source)
     name = str(data.get("name") or Path(source).stem)
     env_spec = dict(_keys(data.get("env"), _ENV, "env keys", source))
     model = data.get("model")
-    if model is None:
+    if model is None or model == NO_MODEL:
+        if "fidelity" in data:
+            raise SystemFileError(f"{source}: `fidelity` checks a model against the environment: it needs a model")
         from vcrl.envs.statistical import statistical_system
 
         return statistical_system(data, source, name, env_spec, delta)
     if model not in MODELS:
         raise SystemFileError(
             f"{source}: model must be one of {', '.join(MODELS)} (exact verification needs the environment's model), "
-            f"or left out for a statistical system; got {model!r}"
+            f"or none (or left out) for a statistical system; got {model!r}"
         )
+    try:
+        settings = FidelitySettings.from_dict(fidelity if fidelity is not None else data.get("fidelity"))
+    except (TypeError, ValueError) as exc:
+        raise SystemFileError(f"{source}: {' '.join(str(exc).split())}") from None
     for key in ("state", "set_state", "observation"):
         if key in data:
             raise SystemFileError(
@@ -272,7 +322,7 @@ def system_from_dict(data: Mapping, source: str, delta: float | None = None) -> 
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise SystemFileError(f"{source}: env seed must be a non-negative integer, got {seed!r}")
     env.reset(seed=seed)  # MiniGrid has no grid before a reset; the seed fixes it (hallways, start, goal)
-    mdp = _build_model(model, env, data, regions_raw, source)
+    mdp, terminal = _build_model(model, env, data, regions_raw, source)
     regions = {str(n): _region(str(n), r, mdp.states, source) for n, r in regions_raw.items()}
     if data.get("initial") is not None:
         initial_set = regions[data["initial"]]
@@ -305,7 +355,34 @@ def system_from_dict(data: Mapping, source: str, delta: float | None = None) -> 
         validate(spec)
     except SpecError as exc:
         raise SystemFileError(f"{source}: {exc}") from None
-    return System(name, source, env_spec, model, mdp, spec, regions, data.get("slip"))
+    report = None
+    if check:
+        cache_key = (source, json.dumps(data, sort_keys=True, default=repr), settings)
+        report = _CHECKED.get(cache_key)
+        if report is None:
+            try:
+                report = check_fidelity(env, model, mdp, terminal, spec, settings, seed)
+            except FidelityError as exc:
+                raise SystemFileError(
+                    f"{source}: the model is not the environment: {exc} (model: none runs the system statistically)"
+                ) from None
+            _CHECKED[cache_key] = report
+        report = dict(report)
+    env.close()
+    return System(
+        name,
+        source,
+        env_spec,
+        model,
+        mdp,
+        spec,
+        regions,
+        data.get("slip"),
+        terminal=terminal,
+        fidelity=report,
+        fidelity_settings=settings,
+        seed=seed,
+    )
 
 
 def _reset_state(model: str, env: Any, seed: int):

@@ -48,7 +48,12 @@ The run ends `infeasible` when no route can reach 1 - delta under the caps
 (the reason says, for each blocking cap, whether it is sigma* or a budget
 cap), and `budget_exhausted` when the global step budget, or the number of
 certification attempts, is spent.  Capped subsystems are never trained
-again, so with the budget every run ends.
+again, so with the budget every run ends.  A run that would end `satisfied`
+ends `contradicted` instead when its final empirical check (rollouts of the
+composed system; in the real environment for a system with a model) lies
+beyond its confidence below the guarantee (`ICRL._satisfied`,
+CONTRADICTION_ALPHA): the guarantee then holds for a model that does not
+stand for the system.
 
 The loop talks to its environment only through the `Backend` protocol
 (`vcrl.icrl.backend`) and persists through a `Recorder` (the run directory),
@@ -79,8 +84,15 @@ from vcrl.verify import composite_success, subsystem_success
 from vcrl.verify.certify import CERTIFY_POWER, SubsystemCertificate, attempt_alpha, rollouts_to_certify
 from vcrl.verify.estimate import clopper_pearson_lower, clopper_pearson_upper, subsystem_confidence
 
-STATUSES = ("satisfied", "infeasible", "budget_exhausted")
+STATUSES = ("satisfied", "infeasible", "budget_exhausted", "contradicted")
 _CERTIFY = 4  # seed purpose of certification rollouts: a stream of their own, never shared with estimation
+_FINAL_CHECK = 5  # seed purpose of a final empirical check drawn at the end (see ICRL._satisfied)
+#: A run that would end `satisfied` ends `contradicted` when a one-sided Clopper-Pearson upper bound on its
+#: final empirical check, at confidence 1 - CONTRADICTION_ALPHA, lies below the guaranteed success.  Where the
+#: guarantee holds, that happens with probability at most CONTRADICTION_ALPHA: a false alarm is a false
+#: statement too, so the level is stringent, and a model that is far from the environment (Taxi's fickle
+#: passenger: 0.7 against 1.0) is still flagged by a few hundred rollouts.
+CONTRADICTION_ALPHA = 1e-6
 
 
 class Recorder(Protocol):
@@ -174,8 +186,9 @@ class ICRL:
     `on_event` receives one dict per event, its kind in `event`: `train`
     (iteration, subsystem, steps, requirement) before a training, `iteration`
     (record) after it, `capped` (subsystem, steps, value, requirement),
-    `replan` (before, after), `certification` (attempt) and `end` (status,
-    reason, iteration)."""
+    `replan` (before, after), `certification` (attempt), `contradicted` (the
+    final check: guaranteed, successes, rollouts, upper, confidence) and `end`
+    (status, reason, iteration)."""
 
     def __init__(
         self,
@@ -430,7 +443,9 @@ class ICRL:
             if met and (not self.statistical or self.task.threshold <= 0 or not dec.path):
                 # exact planning values meet every requirement, or 1 - delta asks nothing, or the initial
                 # state is a target state: no statistical certificate is needed
-                state.status, state.reason = "satisfied", "every requirement is met"
+                if not state.history:  # met before any training: record the plan (and its empirical check)
+                    self._record_plan(state, dec)
+                self._satisfied(state, "every requirement is met")
                 break
             if met:
                 if state.attempts >= cfg.max_certifications:
@@ -438,11 +453,7 @@ class ICRL:
                     state.reason = f"{cfg.max_certifications} certification attempts made, none passed"
                     break
                 if not state.history:  # every route subsystem inherited (task transfer): record the plan first
-                    t0 = time.perf_counter()
-                    record = self._evaluate(state, dec, {}, 0.0)
-                    record["iteration"] = 0
-                    record["wall_time_s"] = time.perf_counter() - t0
-                    state.history.append(record)
+                    self._record_plan(state, dec)
                 passed = self._certify(state, tuple(dec.path))
                 state.elapsed_s = time.perf_counter() - t_start
                 if passed:
@@ -456,10 +467,10 @@ class ICRL:
                     )
                     if "end_to_end" in last and lib:  # sampled entry sets: the end-to-end rollouts grant it
                         how = f"on fresh end-to-end rollouts (the HLM bound beside it uses library certificates of {', '.join(lib)})"
-                    state.status = "satisfied"
-                    state.reason = (
+                    self._satisfied(
+                        state,
                         f"certified {how} at attempt {state.attempts}: the guaranteed success reaches "
-                        f"1 - delta with confidence {cfg.confidence:g}"
+                        f"1 - delta with confidence {cfg.confidence:g}",
                     )
                     break
                 if self.recorder is not None:  # the spent alpha is committed before anything else happens
@@ -520,23 +531,89 @@ class ICRL:
             state.history.append(record)
             state.elapsed_s = time.perf_counter() - t_start
             if not self.statistical and record["guaranteed_success"] >= 1.0 - self.delta:
-                state.status, state.reason = "satisfied", "the guaranteed success reaches 1 - delta"
+                self._satisfied(state, "the guaranteed success reaches 1 - delta")
             if self.recorder is not None:
                 self.recorder.checkpoint(state, {n: self.policies[n] for n in trained}, be, rows)
             self._emit("iteration", record=record)
             if state.status is not None:
                 break
         if not state.history:  # ended before any training (e.g. infeasible from the start): record the plan
-            t0 = time.perf_counter()
-            record = self._evaluate(state, dec, {}, 0.0)
-            record["iteration"] = 0
-            record["wall_time_s"] = time.perf_counter() - t0
-            state.history.append(record)
+            self._record_plan(state, dec)
         state.elapsed_s = time.perf_counter() - t_start
         if self.recorder is not None:
             self.recorder.checkpoint(state, {}, be)
+        if state.status == "contradicted":
+            self._emit("contradicted", **state.history[-1]["contradiction_check"])
         self._emit("end", status=state.status, reason=state.reason, iteration=state.iteration)
         return state
+
+    def _record_plan(self, state: LoopState, dec: Decomposition) -> None:
+        """Record the plan as iteration 0, when the run reaches a verdict before any training."""
+        t0 = time.perf_counter()
+        record = self._evaluate(state, dec, {}, 0.0)
+        record["iteration"] = 0
+        record["wall_time_s"] = time.perf_counter() - t0
+        state.history.append(record)
+
+    def _satisfied(self, state: LoopState, reason: str) -> None:
+        """End the run `satisfied`, unless the final empirical check contradicts the guarantee: then it ends
+        `contradicted`, with both numbers in the reason.
+
+        The one point where a run ends satisfied (the last iteration record exists).  The check is that
+        record's empirical check, of the plan whose value is the guarantee; where the record has none, or the
+        guarantee is about another meta-policy (a rollouts-mode certificate on per-subsystem bounds, whose
+        HLM plan may differ from the working plan), a fresh one is drawn, so the final iteration always has an
+        empirical check.  Contradicted when the one-sided Clopper-Pearson upper bound on its successes at
+        confidence 1 - CONTRADICTION_ALPHA lies below the guaranteed success (see CONTRADICTION_ALPHA).  Where
+        the backend has a model, the empirical check runs in the real environment, so a contradiction says
+        the model does not stand for it."""
+        cfg, record = self.config, state.history[-1]
+        guaranteed = float(record["guaranteed_success"])
+        hlm, plan = planned(self.spec, state)
+        policy = plan.policy
+        empirical = record["empirical_success"]
+        fresh = empirical is None or "successes" not in empirical
+        passing = [a for a in record["certifications"] if a["passed"]]
+        if self.statistical and passing and "end_to_end" not in passing[-1]:
+            # the certificate bounds the HLM plan of its own per-subsystem bounds (Theorem 1)
+            hlm_c = build_hlm(self.spec.with_estimates(attempt_bounds(self.spec, passing[-1])))
+            plan_c = max_reach(hlm_c, hlm_c.lower)
+            if plan_c.policy.rows != policy.rows:
+                hlm, policy, fresh = hlm_c, plan_c.policy, True
+        if fresh:
+            comp = self.backend.composite_rollouts(
+                hlm, policy, self.policies, cfg.rollouts, derive_seed(cfg.seed, state.iteration, 0, _FINAL_CHECK)
+            )
+            state.estimation_steps += comp.steps
+            k, n = comp.successes, comp.rollouts
+            if empirical is None:
+                record["empirical_success"] = _empirical(k, n)
+        else:
+            k, n = int(empirical["successes"]), int(empirical["rollouts"])
+        upper = float(clopper_pearson_upper(k, n, 1.0 - CONTRADICTION_ALPHA))
+        contradicted = upper < guaranteed
+        record["contradiction_check"] = {
+            "guaranteed": guaranteed,
+            "successes": k,
+            "rollouts": n,
+            "upper": upper,
+            "confidence": 1.0 - CONTRADICTION_ALPHA,
+            "contradicted": contradicted,
+            "fresh": fresh,
+        }
+        if not contradicted:
+            state.status, state.reason = "satisfied", reason
+            return
+        why = (
+            "the tabular model does not stand for the environment"
+            if not self.statistical
+            else f"the certificate (confidence {cfg.confidence:g}) does not hold for the system the rollouts run"
+        )
+        state.status = "contradicted"
+        state.reason = (
+            f"the empirical check contradicts the guarantee: {k} of {n} composite rollouts succeeded, at most "
+            f"{upper:.6g} with confidence 1 - {CONTRADICTION_ALPHA:g}, below the guaranteed {guaranteed:.6g}; {why}"
+        )
 
     def _evaluate(self, state: LoopState, dec: Decomposition, trained: Mapping[str, int], train_time: float) -> dict:
         """Replan on the planning values and evaluate the composition (the curves of Figure 4).
@@ -569,14 +646,7 @@ class ICRL:
                 hlm, plan.policy, self.policies, cfg.rollouts, derive_seed(cfg.seed, state.iteration + 1, 0, 2)
             )
             state.estimation_steps += comp.steps
-            k, n = comp.successes, comp.rollouts
-            conf = 0.95
-            empirical = {
-                "mean": k / n,
-                "lower": float(clopper_pearson_lower(k, n, 1 - (1 - conf) / 2)),
-                "upper": float(clopper_pearson_upper(k, n, 1 - (1 - conf) / 2)),
-                "rollouts": n,
-            }
+            empirical = _empirical(comp.successes, comp.rollouts)
         n_steps = sum(trained.values())
         record: dict[str, Any] = {
             "iteration": state.iteration + 1,
@@ -608,3 +678,15 @@ class ICRL:
         if cfg.batch > 1:  # every subsystem of the batch with its steps (loop.batch 1: `trained` says it all)
             record["batch"] = dict(trained)
         return record
+
+
+def _empirical(k: int, n: int) -> dict:
+    """An empirical check's record: the mean and its two-sided 95% Clopper-Pearson interval."""
+    conf = 0.95
+    return {
+        "mean": k / n,
+        "lower": float(clopper_pearson_lower(k, n, 1 - (1 - conf) / 2)),
+        "upper": float(clopper_pearson_upper(k, n, 1 - (1 - conf) / 2)),
+        "rollouts": n,
+        "successes": int(k),
+    }

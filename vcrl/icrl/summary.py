@@ -9,13 +9,24 @@ from vcrl.spec import Spec
 
 def guarantee_statement(state: LoopState, config: ICRLConfig) -> str:
     """What `guaranteed_success` means for this run, in one sentence."""
+    statement = _statement(state, config)
+    check = state.history[-1].get("contradiction_check") if state.history else None
+    if state.status == "contradicted" and check is not None:
+        statement += (
+            f"; but contradicted by the empirical check: {check['successes']} of {check['rollouts']} composite "
+            f"rollouts succeeded, at most {check['upper']:.6g} with confidence {check['confidence']:.10g}"
+        )
+    return statement
+
+
+def _statement(state: LoopState, config: ICRLConfig) -> str:
     g = state.history[-1]["guaranteed_success"] if state.history else 0.0
     if config.estimator == "exact":
         return (
             f"the composed system succeeds with probability at least {g:.6g}, exact for the tabular model "
             "(float64 tables of the executed policies; Theorem 1)"
         )
-    if state.status == "satisfied" and state.attempts:
+    if state.status in ("satisfied", "contradicted") and state.attempts:
         last = state.history[-1]["certifications"][-1]
         how = (
             "end to end, on fresh rollouts of the composed system from the initial state, drawn as the "
@@ -105,4 +116,6 @@ def summary(
         "exact_success": (last["exact_success"] if last else None) if exact else None,
         "policy": dict(policy) if policy is not None else None,
         "subsystems": subs,
+        # the loop's last look before `satisfied`: the guarantee against the empirical check (vcrl.icrl.loop)
+        **({"contradiction_check": last["contradiction_check"]} if last and "contradiction_check" in last else {}),
     }

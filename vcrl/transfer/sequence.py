@@ -53,6 +53,7 @@ import yaml
 from vcrl import jsonio, yamlio
 from vcrl.atomic import write_atomic
 from vcrl.fields import check_keys
+from vcrl.icrl.loop import STATUSES
 from vcrl.rundir import RunDir, check_version, stamp
 from vcrl.transfer.library import Library, LibraryEntry, LibraryError
 
@@ -385,7 +386,7 @@ def _record_problem(data: dict) -> str | None:
         return "labyrinths must be a list of rows"
     for k, row in enumerate(rows, 1):
         status = row.get("status")
-        if status is not None and status not in ("satisfied", "infeasible", "budget_exhausted"):
+        if status is not None and status not in STATUSES:
             return f"row {k}: unknown status {status!r}"
         if status is not None and any(r.get("status") is None for r in rows[: k - 1]):
             return f"row {k} is finished after an unfinished one"
