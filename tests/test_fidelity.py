@@ -75,6 +75,18 @@ class Sure(gymnasium.Wrapper):
 
 def sure(p=0.8):
     return Sure(frozen("4x4", True), p)
+
+
+class Ends(gymnasium.Wrapper):
+    """Deterministic FrozenLake whose episode also ends on entering state 6 (P does not end it there)."""
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        return obs, r, term or obs == 6, trunc, info
+
+
+def ending():
+    return Ends(frozen("4x4", False))
 '''
 
 
@@ -169,6 +181,12 @@ def test_a_wrapper_that_departs_from_P_is_refused_and_the_unwrapped_env_passes(t
     assert t == 0 != model_next and "which the model gives probability 0" in err  # the teleport, named
     plain = load_system(frozen_file(tmp_path, f"{factories}:frozen", {"is_slippery": False}, name="plain"))
     assert plain.fidelity is not None and plain.fidelity["pairs"] > 0 and plain.fidelity["stochastic_pairs"] == 0
+
+
+def test_a_termination_the_model_does_not_have_is_refused(tmp_path, factories):
+    rc, _, err = run(frozen_file(tmp_path, f"{factories}:ending", name="ends"), tmp_path / "ends")
+    assert rc == 2 and err.count("\n") == 1, err
+    assert "led to state 6 and ended the episode; the model does not end it there" in err
 
 
 def test_a_stochastic_deviation_the_stated_resolution_detects_is_refused(tmp_path, factories):

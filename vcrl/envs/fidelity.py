@@ -280,13 +280,32 @@ class _Model:
         return j
 
 
-def _step(env: Any, action: int, where: str) -> bool:
-    """`env.step(action)`; whether the episode terminated (truncation is ignored: see the module docstring)."""
+def _step(env: Any, m: _Model, i: int, a: int) -> bool:
+    """`env.step(a)` from model state i; whether the episode terminated (truncation is ignored: see the module
+    docstring)."""
     try:
-        _, _, terminated, _, _ = env.step(action)
+        _, _, terminated, _, _ = env.step(a)
     except Exception as exc:
-        raise FidelityError(f"env.step from {where} raised {type(exc).__name__}: {exc}") from None
+        raise FidelityError(f"env.step from {m.pair(i, a)} raised {type(exc).__name__}: {exc}") from None
     return bool(terminated)
+
+
+def _place(access: StateAccess, env: Any, state: Any) -> None:
+    try:
+        access.place(env, state)
+    except Exception as exc:
+        raise FidelityError(
+            f"the environment cannot be put in state {_describe(state)} ({access.family}: {type(exc).__name__}: {exc})"
+        ) from None
+
+
+def _read(access: StateAccess, env: Any) -> Any:
+    try:
+        return access.read(env)
+    except Exception as exc:
+        raise FidelityError(
+            f"the environment's state cannot be read ({access.family}: {type(exc).__name__}: {exc})"
+        ) from None
 
 
 def binomial_tests(n: np.ndarray, p: np.ndarray, counts: np.ndarray, alpha: float) -> tuple[np.ndarray, float]:
@@ -322,41 +341,13 @@ def check_fidelity(
 
     `terminal` marks the model states where the real episode ends; `seed` is the system file's reset seed,
     which also seeds the check (the same file is checked the same way every time)."""
-    try:
-        return _check(env, model, mdp, terminal, spec, settings, seed)
-    except (AttributeError, TypeError, IndexError) as exc:  # the environment cannot be put in, or read as, a state
-        raise FidelityError(
-            f"the fidelity check cannot set or read the environment's state ({type(exc).__name__}: {exc})"
-        ) from None
-
-
-def _check(env, model, mdp, terminal, spec, settings, seed) -> dict:
     access = state_access(model, seed)
     nxt, probs = executed_model(model, mdp)
     m = _Model(mdp, nxt, probs, terminal, access)
     n_actions = nxt.shape[1]
-    stop = terminal | mdp.absorbing
-    states = reachable_states(mdp, spec, stop)
+    states = reachable_states(mdp, spec, terminal | mdp.absorbing)
     access.new_episode(env, seed)
-    tests: list[tuple[int, int, int, float, int, int]] = []  # (state, action, outcome, p, count, draws)
-    single = 0
-    stochastic_pairs = 0
-    for i in states:
-        i = int(i)
-        for a in range(n_actions):
-            support = m.outcomes(i, a)
-            n = settings.draws if len(support) > 1 else settings.deterministic_draws
-            counts: dict[int, int] = {}
-            for _ in range(n):
-                access.fresh(env)
-                access.place(env, mdp.states[i])
-                terminated = _step(env, a, m.pair(i, a))
-                j = m.check(i, a, access.read(env), terminated, "")
-                counts[j] = counts.get(j, 0) + 1
-            single += n
-            if len(support) > 1:
-                stochastic_pairs += 1
-                tests += [(i, a, t, p, counts.get(t, 0), n) for t, p in sorted(support.items())]
+    tests, single, stochastic_pairs = _single_steps(env, m, access, states, settings)
     arr = np.array([t[3:] for t in tests], dtype=float).reshape(-1, 3)
     pv, resolution = binomial_tests(arr[:, 2].astype(np.int64), arr[:, 0], arr[:, 1], settings.alpha)
     level = settings.alpha / max(1, len(tests))
@@ -382,6 +373,29 @@ def _check(env, model, mdp, terminal, spec, settings, seed) -> dict:
     }
 
 
+def _single_steps(env: Any, m: _Model, access: StateAccess, states: np.ndarray, settings: FidelitySettings):
+    """Draw `env.step` from every pair; (binomial tests (state, action, outcome, p, count, draws), draws made,
+    pairs with several outcomes)."""
+    tests: list[tuple[int, int, int, float, int, int]] = []
+    single = stochastic_pairs = 0
+    for i in map(int, states):
+        for a in range(m.nxt.shape[1]):
+            support = m.outcomes(i, a)
+            n = settings.draws if len(support) > 1 else settings.deterministic_draws
+            counts: dict[int, int] = {}
+            for _ in range(n):
+                access.fresh(env)
+                _place(access, env, m.mdp.states[i])
+                terminated = _step(env, m, i, a)
+                j = m.check(i, a, _read(access, env), terminated, "")
+                counts[j] = counts.get(j, 0) + 1
+            single += n
+            if len(support) > 1:
+                stochastic_pairs += 1
+                tests += [(i, a, t, p, counts.get(t, 0), n) for t, p in sorted(support.items())]
+    return tests, single, stochastic_pairs
+
+
 def _trajectories(env: Any, m: _Model, access: StateAccess, spec: Spec, settings: FidelitySettings, seed: int) -> int:
     """Follow random actions in the environment and check every transition; the number of steps taken."""
     mdp = m.mdp
@@ -397,8 +411,8 @@ def _trajectories(env: Any, m: _Model, access: StateAccess, spec: Spec, settings
         where = "the environment's reset" if start is None else f"state {_describe(start)}"
         access.new_episode(env, int(rng.integers(2**31)))
         if start is not None:
-            access.place(env, start)
-        here = access.read(env)
+            _place(access, env, start)
+        here = _read(access, env)
         i = mdp.index.get(here)
         if i is None:
             raise FidelityError(f"the environment's reset put it in {here!r}, which is not a state of the model")
@@ -406,9 +420,9 @@ def _trajectories(env: Any, m: _Model, access: StateAccess, spec: Spec, settings
             if m.terminal[i]:
                 break
             a = int(rng.integers(n_actions))
-            terminated = _step(env, a, m.pair(i, a))
+            terminated = _step(env, m, i, a)
             total += 1
-            i = m.check(i, a, access.read(env), terminated, f"(step {k + 1} of a random trajectory from {where}) ")
+            i = m.check(i, a, _read(access, env), terminated, f"(step {k + 1} of a random trajectory from {where}) ")
             if terminated:
                 break
     return total
@@ -416,10 +430,14 @@ def _trajectories(env: Any, m: _Model, access: StateAccess, spec: Spec, settings
 
 def describe(report: Mapping[str, Any]) -> str:
     """The fidelity check in words, for the guarantee statement."""
+    stochastic = (
+        f", {report['draws']} draws each for the {report['stochastic_pairs']} with several outcomes (exact "
+        f"binomial tests, alpha {report['alpha']:g}, resolution {report['resolution']:.3g})"
+        if report["stochastic_pairs"]
+        else ""
+    )
     return (
         f"checked against the environment before training: {report['pairs']} state-action pairs, "
-        f"{report['draws']} draws per pair with several outcomes ({report['stochastic_pairs']} pairs; exact "
-        f"binomial tests, alpha {report['alpha']:g}, resolution {report['resolution']:.3g}) and "
-        f"{report['deterministic_draws']} per deterministic one, {report['episodes']} random trajectories "
-        f"({report['transitions']} steps)"
+        f"{report['deterministic_draws']} draw(s) each for those with one outcome{stochastic}, and "
+        f"{report['episodes']} random trajectories ({report['transitions']} steps)"
     )
