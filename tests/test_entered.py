@@ -273,56 +273,73 @@ def _hlm_max_reach(hlm, p: dict) -> float:
 
 @st.composite
 def frozen_lakes(draw):
-    """A slippery 4x4 FrozenLake (Gymnasium's own random map) as a system file with a model: waypoint regions of
-    1-3 states, subsystems from the start (or a waypoint) to a waypoint (exiting in part of it) or the goal."""
+    """A 4x4 FrozenLake (Gymnasium's own random map, slippery or not) as a system file with a model: waypoint
+    regions of 1-2 states, subsystems from the start region (the start, and maybe one more state) or a waypoint
+    to a waypoint (exiting in part of it) or the goal, each with a horizon tight for the states it is entered
+    in, so that the states no predecessor exits in matter to the old rule."""
     from gymnasium.envs.toy_text.frozen_lake import generate_random_map
 
     desc = generate_random_map(size=4, p=0.8, seed=draw(st.integers(0, 10_000)))
+    slippery = draw(st.booleans())
     flat = "".join(desc)
     holes = [i for i, ch in enumerate(flat) if ch == "H"]
-    free = [i for i, ch in enumerate(flat) if ch == "F"]
     goal = flat.index("G")
-    order = draw(st.permutations(free))
-    n_way = draw(st.integers(1, min(2, len(order) // 2)))
+    order = draw(st.permutations([i for i, ch in enumerate(flat) if ch == "F"]))
+    n_way = draw(st.integers(1, min(2, (len(order) - 1) // 2)))
     ways = [sorted(order[2 * k : 2 * k + draw(st.integers(1, 2))]) for k in range(n_way)]
-    regions = {"start": {"states": [0]}, "goal": {"states": [goal]}}
+    start = [0, order[-1]] if draw(st.booleans()) else [0]  # a start region wider than the initial state
+    regions = {
+        "start": {"states": start},
+        "goal": {"states": [goal]},
+        **{f"w{k}": {"states": w} for k, w in enumerate(ways)},
+    }
     if holes:
         regions["holes"] = {"states": holes}
-    subs, declared = [], {}
+    edges = []  # (entry region, exit region, exit states)
     nodes = ["S", *range(n_way), "G"]
     for i in nodes[:-1]:
         for j in nodes[1:]:
-            chain = (i, j) in (("S", 0), (0, "G"))
-            if i == j or not (chain or draw(st.booleans())):
+            if i == j or not ((i, j) in (("S", 0), (0, "G")) or draw(st.booleans())):
                 continue
-            name = f"c{len(subs)}"
-            entry = "start" if i == "S" else f"w{i}"
-            regions.setdefault(entry, {"states": [0] if i == "S" else ways[i]})
             if j == "G":
-                exit_, exit_set = "goal", {goal}
+                edges.append(("start" if i == "S" else f"w{i}", "goal", {goal}))
             else:
-                part = draw(st.lists(st.sampled_from(ways[j]), min_size=1, unique=True))
-                exit_, exit_set = f"x{len(subs)}", set(part)
-                regions[exit_] = {"states": sorted(part)}
-                regions.setdefault(f"w{j}", {"states": ways[j]})
-            horizon = draw(st.integers(2, 12))
-            subs.append({"name": name, "entry": entry, "exit": exit_, "horizon": horizon})
-            declared[name] = (set(regions[entry]["states"]), exit_set, horizon)
+                part = set(draw(st.lists(st.sampled_from(ways[j]), min_size=1, unique=True)))
+                regions[f"x{len(edges)}"] = {"states": sorted(part)}
+                edges.append(("start" if i == "S" else f"w{i}", f"x{len(edges)}", part))
+    entered = {"start": {0}} | {f"w{k}": set() for k in range(n_way)}
+    for _, x, part in edges:
+        for k, w in enumerate(ways):
+            if part <= set(w):
+                entered[f"w{k}"] |= part
+    subs, declared = [], {}
+    for entry, exit_, exit_set in edges:
+        near = min(
+            (
+                abs(x // 4 - y // 4) + abs(x % 4 - y % 4)
+                for x in entered[entry] or regions[entry]["states"]
+                for y in exit_set
+            )
+        )
+        horizon = max(1, near + draw(st.integers(0, 12 if slippery else 1)))
+        name = f"c{len(subs)}"
+        subs.append({"name": name, "entry": entry, "exit": exit_, "horizon": horizon})
+        declared[name] = (set(regions[entry]["states"]), set(exit_set), horizon)
     data = {
         "name": "lake",
-        "env": {"id": "FrozenLake-v1", "kwargs": {"desc": desc, "is_slippery": True}},
+        "env": {"id": "FrozenLake-v1", "kwargs": {"desc": desc, "is_slippery": slippery}},
         "model": "toy-text",
-        "delta": draw(st.sampled_from([0.5, 0.7, 0.8, 0.9])),
-        "initial": "start",
+        "delta": draw(st.sampled_from([0.05, 0.3, 0.6, 0.9])),
+        "initial": "start0",
         "target": "goal",
         **({"failure": "holes"} if holes else {}),
-        "regions": regions,
+        "regions": {**regions, "start0": {"states": [0]}},
         "subsystems": subs,
     }
     return data, declared, set(holes), goal
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(frozen_lakes())
 def test_verdicts_are_true_on_frozen_lake_systems(case):
     from vcrl.backends.tabular import tabular_backend
