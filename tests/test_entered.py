@@ -315,11 +315,9 @@ def frozen_lakes(draw):
     subs, declared = [], {}
     for entry, exit_, exit_set in edges:
         near = min(
-            (
-                abs(x // 4 - y // 4) + abs(x % 4 - y % 4)
-                for x in entered[entry] or regions[entry]["states"]
-                for y in exit_set
-            )
+            abs(x // 4 - y // 4) + abs(x % 4 - y % 4)
+            for x in entered[entry] or regions[entry]["states"]
+            for y in exit_set
         )
         horizon = max(1, near + draw(st.integers(0, 12 if slippery else 1)))
         name = f"c{len(subs)}"
