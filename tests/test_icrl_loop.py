@@ -254,7 +254,9 @@ def test_resume_after_random_sigkills_equals_uninterrupted(labyrinth_run, tmp_pa
         # whatever the moment, the directory holds a consistent last complete iteration
         if (out / "state.json").exists():
             state = json.loads((out / "state.json").read_text())
-            lines = read_iterations(out)
+            # iterations.jsonl is derived from state.json and written after it: a kill between the two writes of
+            # the first checkpoint leaves none yet (a resume rewrites it)
+            lines = read_iterations(out) if (out / "iterations.jsonl").exists() else []
             assert len(lines) in (state["iteration"], state["iteration"] - 1)
             assert [r["iteration"] for r in lines] == list(range(1, len(lines) + 1))
         args = ["run", "--resume", out, "--no-report"]
