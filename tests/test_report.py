@@ -452,6 +452,11 @@ def test_report_refuses_a_config_whose_layout_no_longer_loads(labyrinth_run, tmp
     layout["map"] = layout["map"].replace("S", "X", 1)  # an unknown map character
     config["layout"]["text"] = yaml.safe_dump(layout, sort_keys=False)
     (run / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    rc, out, err = main_inprocess("report", run)  # the seal tells first
+    assert rc == 2 and out == "" and err.count("\n") == 1 and "layout.text is not the value it was sealed with" in err
+    # without the seal and dependencies (a record written before vcrl sealed them), the layout's own check tells
+    del config["seal"], config["dependencies"]
+    (run / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
     rc, out, err = main_inprocess("report", run)
     assert rc == 2 and out == ""
     assert err.count("\n") == 1 and "config.yaml" in err and "unknown map character 'X'" in err

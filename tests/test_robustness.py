@@ -42,7 +42,8 @@ file that is empty or ends inside a row must exit 2 in `run --resume`, and a
 resume that passes must leave train.csv byte for byte as it was (a finished
 run has no uncommitted rows to drop, so nothing may be lost).  Commands are
 not stopped by files they do not read: `report` by state.json, a policy file
-or train.csv, `verify` by summary.json, iterations.jsonl or train.csv.  A
+or train.csv, `verify` by train.csv (verify reads every other record, and
+checks them against each other and against its recomputation).  A
 separate test holds the readers' field lists against docs/schemas, so that a
 field added to a schema and not to the readers (or back) fails at once.
 
@@ -132,8 +133,8 @@ PLAN = {
 READERS = {
     "config.yaml": ("report", "verify", "resume"),
     "state.json": ("verify", "resume"),
-    "iterations.jsonl": ("report", "resume"),
-    "summary.json": ("report", "resume"),
+    "iterations.jsonl": ("report", "verify", "resume"),
+    "summary.json": ("report", "verify", "resume"),
     "train.csv": ("resume",),
     "policy": ("verify", "resume"),
 }
@@ -141,8 +142,6 @@ BYSTANDERS = {
     "state.json": ("report",),
     "policy": ("report",),
     "train.csv": ("report", "verify"),
-    "iterations.jsonl": ("verify",),
-    "summary.json": ("verify",),
 }
 SCHEMA = {"config.yaml": "config", "state.json": "state", "summary.json": "summary"}
 DERIVED = {"summary.json", "iterations.jsonl"}  # rewritten from state.json by run --resume

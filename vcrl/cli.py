@@ -222,7 +222,8 @@ def cmd_run(args) -> int:
     if not args.no_report:
         from vcrl.report import write_report
 
-        write_report(rundir.path)
+        with rundir.lock():  # the run has released it; a report is written by one process at a time too
+            write_report(rundir.path)
     if args.json:
         print_json(summary)
     else:
@@ -259,16 +260,19 @@ def cmd_report(args) -> int:
 
     _check_prism_flags(args)
     run = RunDir.open(args.dir)
-    if args.prism:
-        from vcrl.experiment import certified_model
+    with run.lock():  # it writes report.html and plots/: one process at a time
+        if args.prism:
+            from vcrl.experiment import certified_model
 
-        _write_certified_prism(args, *certified_model(run.path))
-    path = write_report(run.path)
+            _write_certified_prism(args, *certified_model(run.path))
+        path = write_report(run.path)
     print(path)
     return 0
 
 
 def cmd_verify(args) -> int:
+    """Exit 0 when every recorded value agrees with its recomputation (and Theorem 1 holds), 1 when one does not
+    (the run does not verify: both values are printed), 2 for records that cannot be read or checked."""
     from rich.table import Table
 
     from vcrl import experiment
@@ -278,9 +282,10 @@ def cmd_verify(args) -> int:
     if args.prism:  # the recorded model with the p_c that verify recomputed
         hlm, _, basis = experiment.certified_model(Path(args.dir))
         _write_certified_prism(args, hlm, out["certified_values"], basis + ", recomputed by vcrl verify")
+    status = 0 if out["verified"] else 1
     if args.json:
         print_json(out)
-        return 0
+        return status
     table = Table(title=f"verification of {args.dir}")
     for col in ("subsystem", "steps", "exact inf σ", "recorded", "rollout mean", "CP lower bound", "rollouts"):
         table.add_column(col, justify="left" if col == "subsystem" else "right")
@@ -309,7 +314,20 @@ def cmd_verify(args) -> int:
             f"certificate recomputed from the recorded rollouts of attempt {rec['attempt']}: {rec['value']:.6f} "
             f"({'matches' if rec['matches'] else 'DIFFERS FROM'} the recorded {rec['recorded_value']:.6f})"
         )
-    return 0
+    tol = out["tolerance"]
+    if out["verified"]:
+        con.print(
+            f"the run verifies: every recorded value agrees with its recomputation (within {tol['tables']:g} from "
+            f"policy tables, {tol['counts']:g} from rollout counts)"
+        )
+        return 0
+    con.print(f"the run does not verify: {len(out['mismatches'])} recorded values differ from their recomputation")
+    for m in out["mismatches"]:
+        within = "" if m["tolerance"] is None else f" (tolerance {m['tolerance']:g})"
+        con.print(f"  {m['record']}: {m['field']} is {m['recorded']!r}, recomputed {m['recomputed']!r}{within}")
+    if not out["theorem1_holds"]:
+        con.print(f"  Theorem 1: the exact success {f(out['exact_success'])} is below the guarantee")
+    return 1
 
 
 def cmd_baseline(args) -> int:
@@ -620,7 +638,11 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--parametric", action="store_true", help="with --prism: leave every p_c undefined")
     rep.set_defaults(func=cmd_report)
 
-    ver = sub.add_parser("verify", help="re-check a run's saved policies without training")
+    ver = sub.add_parser(
+        "verify",
+        help="check a run's records without training: recompute every recorded value and compare (exit 1 if one "
+        "differs)",
+    )
     ver.add_argument("dir", help="a run directory")
     ver.add_argument(
         "--rollouts", type=_integer(1), metavar="N", help="fresh rollouts per subsystem (default: the run's)"

@@ -20,7 +20,7 @@ from vcrl import __version__, yamlio
 from vcrl.fields import check_keys, from_mapping
 from vcrl.icrl import ICRL, Capability, ICRLConfig, LoopState, summary
 from vcrl.icrl.executor import Executor
-from vcrl.rundir import RunDir, RunDirError, stamp
+from vcrl.rundir import RunDir, RunDirError, dependency_record, stamp
 from vcrl.trainer_names import BUILTIN_TRAINERS
 
 
@@ -78,7 +78,17 @@ def load_config(path: str | Path | None) -> dict:
 
 
 def resolve(layout: str, user: dict, seed: int | None, delta: float | None, trainer: str | None = None) -> dict:
-    """The fully resolved configuration, validated by building every part once."""
+    """The fully resolved configuration, validated by building every part once, with what the run depends on
+    (`dependencies`: the sha256 of the layout text, and the file and sha256 of every module a system file imports;
+    `vcrl verify` and `--resume` refuse a run whose dependencies have changed)."""
+    from vcrl.envs.system import recording_imports
+
+    with recording_imports() as modules:
+        config = _resolve(layout, user, seed, delta, trainer)
+    return {**config, "dependencies": dependency_record(config["layout"]["text"], modules)}
+
+
+def _resolve(layout: str, user: dict, seed: int | None, delta: float | None, trainer: str | None = None) -> dict:
     from vcrl.envs.layout import load_layout, resolve_layout_path
     from vcrl.envs.system import is_system_text, load_system
     from vcrl.learn.ppo import PPOConfig
@@ -402,6 +412,7 @@ def rebuild(rundir: RunDir):
     """`build` for a recorded run: a config.yaml that no longer builds (a layout, PPO or loop setting that
     vcrl refuses) gives one line naming it."""
     config = rundir.config()  # its own checks first (RunDirError)
+    rundir.check_dependencies(config)  # before any of the system file's modules runs
     try:
         return build(config)
     except (KeyError, TypeError, ValueError, IndexError, yaml.YAMLError) as exc:  # LayoutError is a ValueError
@@ -438,25 +449,32 @@ def run(
     before the run directory is made)."""
     backend, icrl_cfg = build(config)
     runner = executor_for(backend, config, executor, **executor_options)
+    rundir = None
     try:
-        rundir = RunDir.create(out, config)
+        rundir = RunDir.create(out, config, hold=True)  # locked until the run ends: one process writes it
         if on_event is not None:
             on_event({"event": "start", "out": str(out), "config": config})
         loop = ICRL(backend, icrl_cfg, rundir, on_event, runner)
         state = loop.run()
         return finish(loop, state, rundir), rundir
     finally:
-        runner.close()
+        try:
+            runner.close()
+        finally:
+            if rundir is not None:
+                rundir.release()
 
 
 def resume(out: Path, on_event=None, executor: str | Executor = "local", **executor_options) -> tuple[dict, RunDir]:
-    """Continue the run in `out` from its last complete iteration (on any executor: the result is the same)."""
-    loop, state, rundir = resumed(out, on_event, executor, **executor_options)
-    try:
-        state = loop.run(state)
-        return finish(loop, state, rundir), rundir
-    finally:
-        loop.executor.close()
+    """Continue the run in `out` from its last complete iteration (on any executor: the result is the same), holding
+    the directory's lock: a second process on it is refused before anything is read or written."""
+    with RunDir.open(out).lock():
+        loop, state, rundir = resumed(out, on_event, executor, **executor_options)
+        try:
+            state = loop.run(state)
+            return finish(loop, state, rundir), rundir
+        finally:
+            loop.executor.close()
 
 
 def resumed(
@@ -508,72 +526,263 @@ def finish(loop: ICRL, state: LoopState, rundir: RunDir) -> dict:
     return out
 
 
+#: How closely `vcrl verify`'s recomputations must agree with the recorded values (absolute).
+#: TABLE_TOLERANCE for values computed from policy tables (exact infima, the exact composite success, an exact-mode
+#: guarantee): on the machine that wrote the run, verify repeats the same float64 computation on the same bytes
+#: and agrees to about 1e-12 (in practice exactly).  A network's table (PPO, SB3) is its float32 forward pass, and
+#: XLA or torch may round it differently on another CPU model (another vector instruction set), moving action
+#: probabilities by a few float32 ulps (1e-7); 1e-6 leaves room for that and is far below any difference that
+#: changes a verdict.  (Such rounding could in principle move a success by up to about T_c x 1e-7; a recomputation
+#: off by more than 1e-6 is reported with both numbers, never passed over.)  COUNT_TOLERANCE for values recomputed
+#: from recorded rollout counts alone (certificates, their alpha ledger): float64 arithmetic, 1e-9.
+TABLE_TOLERANCE = 1e-6
+COUNT_TOLERANCE = 1e-9
+
+
+def _route_policy(hlm, route):
+    """The deterministic meta-policy that runs `route` from the initial HLM class (MetaPolicy.deterministic), or
+    None when `route` is not a chain of subsystems available one after the other from there."""
+    from vcrl.hlm.planning import MetaPolicy
+
+    choice, s = {}, hlm.initial
+    for name in route:
+        k = hlm.index.get(name)
+        if k is None or k not in hlm.actions[s] or s in choice:
+            return None
+        choice[s] = k
+        s = int(hlm.succ[k])
+    return MetaPolicy.deterministic(hlm, choice)
+
+
 def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> dict:
-    """Re-check a run without training: its recorded certificate, exact sigma where the backend is exact,
-    and a separate check on fresh rollouts (which grants nothing: it is one more look at the data)."""
+    """Check a run's records without training, holding the directory's lock (a run still writing it would be read
+    half-way; a read-only directory is read unlocked).
+
+    Every record is read through its validating reader (RunDirError, exit 2, for one that is unreadable, of
+    another version, edited in config.yaml, inconsistent with the others, a policy file off its checksum, or a
+    system file module changed since the run was built).  Then every recorded value that can be recomputed is
+    recomputed and compared (`mismatches`, `verified`): exact infima and the exact composite success where the
+    backend is exact, the guarantee (exact: the HLM value of the recorded route; rollouts: the passing attempt's
+    certificate from its counts, with every attempt's value, verdict and alpha), and the route.  A separate check
+    on fresh rollouts grants nothing: it is one more look at the composed system."""
+    rundir = RunDir.open(out)
+    with rundir.lock(required=False):
+        return _verify(rundir, rollouts, seed)
+
+
+def _verify(rundir: RunDir, rollouts: int | None, seed: int | None) -> dict:
+    import copy
+
+    from vcrl.hlm import build_hlm
+    from vcrl.hlm.planning import MetaPolicy, evaluate
     from vcrl.icrl import certificate_value, certified_values, derive_seed, planned
     from vcrl.icrl.backend import exact_backend
+    from vcrl.icrl.loop import hlm_certificate_value
+    from vcrl.properties import Reach
     from vcrl.verify import composite_success, subsystem_success
+    from vcrl.verify.certify import SubsystemCertificate, attempt_alpha
     from vcrl.verify.estimate import subsystem_confidence
 
-    rundir = RunDir.open(out)
-    backend, cfg = rebuild(rundir)
+    out = rundir.path
+    config = rundir.config()
+    backend, cfg = rebuild(rundir)  # config.yaml's seal and the system file's modules are checked first
+    _, history, summary = rundir.records()  # each record checked, and all against each other
     state = loop_state(rundir)
-    if state is None:
-        raise RunDirError(f"{out} has no completed iteration to verify")
-    policies = rundir.load_policies(state, backend)
-    exact_be = exact_backend(backend)
-    # the certificate, recomputed from the attempts' recorded counts alone
-    attempts = state.certifications()
-    passing = next((a for a in attempts if a["passed"]), None)
-    recorded = None
-    if passing is not None:
-        value = certificate_value(backend.spec, passing)
-        recorded = {
-            "attempt": passing["attempt"],
-            "value": value,
-            "recorded_value": passing["value"],
-            "matches": abs(value - passing["value"]) <= 1e-12,
-            "confidence": cfg.confidence,
-            "attempts": len(attempts),
-        }
+    assert state is not None  # records() refuses a run without a checkpoint
+    policies = rundir.load_policies(state, backend)  # each against its checksum in state.json
+    spec, exact_be = backend.spec, exact_backend(backend)
+    statistical = cfg.estimator == "rollouts"
+    threshold = Reach.from_delta(cfg.delta if cfg.delta is not None else spec.task.delta).threshold
+    last, last_line = state.history[-1], f"iterations.jsonl line {len(history)}"
+    mismatches: list[dict] = []
+
+    def check(record: str, field: str, recorded, recomputed, tol: float | None) -> None:
+        if isinstance(recomputed, float | int) and isinstance(recorded, float | int) and not isinstance(recorded, bool):
+            differs = abs(recorded - recomputed) > (tol or 0.0)
+        else:
+            differs = recorded != recomputed
+        if differs:
+            mismatches.append(
+                {"record": record, "field": field, "recorded": recorded, "recomputed": recomputed, "tolerance": tol}
+            )
+
+    # per subsystem: the exact infimum (and mean) of the saved policy, against every record that holds it
     n = rollouts or cfg.estimate_rollouts
     base = derive_seed(cfg.seed if seed is None else seed, 10**6, 0, 3)
-    conf = subsystem_confidence(cfg.confidence, len(backend.spec.subsystems))
-    subs = {}
-    for k, c in enumerate(backend.spec.subsystems):
-        pol = policies.get(c.name)
+    conf = subsystem_confidence(cfg.confidence, len(spec.subsystems))
+    subs, tables, infima = {}, {}, {}
+    for k, c in enumerate(spec.subsystems):
+        pol, rec = policies.get(c.name), state.subsystems[c.name]
         est = backend.estimate(c.name, pol, n, conf, base + k)
-        exact = None if exact_be is None else subsystem_success(exact_be.mdp, c, exact_be.table(c.name, pol))
+        exact = None
+        if exact_be is not None:
+            tables[c.name] = exact_be.table(c.name, pol)
+            exact = subsystem_success(exact_be.mdp, c, tables[c.name])
+            if rec.exact is not None or pol is not None:  # estimated by the run (untrained ones never are)
+                infima[c.name] = exact.infimum
+                for where, value in (
+                    ("state.json", rec.exact),
+                    (last_line, last["subsystems"][c.name]["exact"]),
+                    *((("summary.json", summary["subsystems"][c.name]["exact"]),) if summary else ()),
+                ):
+                    check(where, f"subsystems.{c.name}.exact", value, exact.infimum, TABLE_TOLERANCE)
+                check("state.json", f"subsystems.{c.name}.exact_mean", rec.exact_mean, exact.mean, TABLE_TOLERANCE)
         subs[c.name] = {
             "trained": pol is not None,
-            "steps": state.subsystems[c.name].steps,
+            "steps": rec.steps,
             "exact": None if exact is None else exact.infimum,
-            "recorded_exact": state.subsystems[c.name].exact,
+            "recorded_exact": rec.exact,
             "estimate": est.mean,
             "lower_bound": est.lower_bound,
             "rollouts": est.rollouts,
         }
-        if exact is not None:
-            state.subsystems[c.name].lower_bound = exact.infimum
-    hlm, plan = planned(backend.spec, state)  # with exact infima where the backend is exact
+
+    # the certification attempts (rollouts mode): each value from its counts, its verdict and its alpha
+    attempts = [(line, a) for line, r in enumerate(state.history, 1) for a in r.get("certifications", [])]
+    finite = Capability.FINITE_ENTRY in backend.capabilities
+    alpha_left, spent = cfg.alpha - state.alpha_inherited, 0.0
+    passing, recorded = None, None
+    for line, a in attempts:
+        where = f"iterations.jsonl line {line}, certification attempt {a['attempt']}"
+        value = certificate_value(spec, a)
+        check(where, "value", a["value"], value, COUNT_TOLERANCE)
+        check(where, "passed", a["passed"], value >= threshold, None)
+        fresh = [name for name, d in a["subsystems"].items() if "inherited" not in d]
+        alpha_j = attempt_alpha(alpha_left, a["attempt"]) if fresh or not finite else 0.0
+        spent += alpha_j
+        check(where, "alpha", a["alpha"], alpha_j, COUNT_TOLERANCE)
+        check(where, "alpha_spent", a["alpha_spent"], spent, COUNT_TOLERANCE)
+        e2e_alpha = 0.0 if finite else alpha_j / 2
+        share = (alpha_j - e2e_alpha) / max(1, len(fresh))
+        for name, d in a["subsystems"].items():
+            check(
+                where, f"subsystems.{name}.bound", d["bound"], SubsystemCertificate.from_dict(d).bound, COUNT_TOLERANCE
+            )
+            lib = state.inherited.get(name)
+            if "inherited" in d:  # the library's certificate, as the checkpoint holds it
+                cert = (lib or {}).get("certificate") or {}
+                for key in ("successes", "trials", "confidence"):
+                    check(where, f"subsystems.{name}.{key}", d[key], cert.get(key), COUNT_TOLERANCE)
+                check(where, f"subsystems.{name}.alpha", d.get("alpha"), (lib or {}).get("alpha"), COUNT_TOLERANCE)
+            else:
+                check(where, f"subsystems.{name}.confidence", d["confidence"], 1.0 - share, COUNT_TOLERANCE)
+        if "end_to_end" in a:
+            check(where, "end_to_end.confidence", a["end_to_end"]["confidence"], 1.0 - e2e_alpha, COUNT_TOLERANCE)
+            check(
+                where,
+                "hlm_value_conditional",
+                a["hlm_value_conditional"],
+                hlm_certificate_value(spec, a),
+                COUNT_TOLERANCE,
+            )
+        if a["passed"] and passing is None:
+            passing = (line, a)
+            recorded = {
+                "attempt": a["attempt"],
+                "value": value,
+                "recorded_value": a["value"],
+                "matches": abs(value - a["value"]) <= COUNT_TOLERANCE,
+                "confidence": cfg.confidence,
+                "attempts": len(attempts),
+            }
+
+    # the guarantee and its route
+    hlm = build_hlm(spec)
+    if not statistical:  # the HLM value of the recorded route with the recomputed infima (Theorem 1's bound)
+        redone = copy.deepcopy(state)
+        for name, v in infima.items():
+            redone.subsystems[name].lower_bound = v
+        planning_hlm, plan = planned(spec, redone)
+        route = list(last["route"])
+        meta = _route_policy(planning_hlm, route)
+        if meta is None:  # not a route of the HLM: the recomputed plan's stands in (and the route differs below)
+            route, meta = list(plan.path), plan.policy
+        guaranteed = float(evaluate(planning_hlm, planning_hlm.lower, meta)[planning_hlm.initial])
+        if plan.value > guaranteed + TABLE_TOLERANCE:  # the recorded route is not the best, nor tied with it
+            mismatches.append(
+                {
+                    "record": last_line,
+                    "field": "route",
+                    "recorded": route,
+                    "recomputed": f"{'-'.join(plan.path)} (HLM value {plan.value:.6g} > {guaranteed:.6g})",
+                    "tolerance": TABLE_TOLERANCE,
+                }
+            )
+        tolerance = TABLE_TOLERANCE
+    elif passing is not None:  # the passing attempt's certificate, on its own route
+        line, a = passing
+        guaranteed = certificate_value(spec, a)
+        route = list(a["end_to_end"]["route"] if "end_to_end" in a else a["route"])
+        check("state.json", "certified", state.certified, guaranteed, COUNT_TOLERANCE)
+        for name, d in a["subsystems"].items():
+            if "exact" in d and name in infima:
+                check(
+                    f"iterations.jsonl line {line}, certification attempt {a['attempt']}",
+                    f"subsystems.{name}.exact",
+                    d["exact"],
+                    infima[name],
+                    TABLE_TOLERANCE,
+                )
+        redone = state
+        tolerance = COUNT_TOLERANCE
+    else:  # no attempt passed: no guarantee; the route is the last one planned
+        guaranteed, route, redone, tolerance = 0.0, list(last["route"]), state, COUNT_TOLERANCE
+    recorded_route = list(last.get("guaranteed_route") or last["route"])
+    check(last_line, "guaranteed_success", last["guaranteed_success"], guaranteed, tolerance)
+    check(last_line, "guaranteed_route" if statistical else "route", recorded_route, route, None)
+    if summary is not None:
+        check("summary.json", "guaranteed_success", summary["guaranteed_success"], guaranteed, tolerance)
+        check("summary.json", "path", summary["path"], route, None)
+        if summary["status"] == "satisfied" and route and guaranteed < threshold - tolerance:
+            mismatches.append(
+                {
+                    "record": "summary.json",
+                    "field": "status",
+                    "recorded": "satisfied",
+                    "recomputed": f"not satisfied: the guaranteed success {guaranteed:.6g} is below 1 - delta",
+                    "tolerance": tolerance,
+                }
+            )
+
+    # the exact composite success: of the guaranteed route's meta-policy (Theorem 1's left side), and of the last
+    # record's route, against the exact success recorded for it
+    meta = _route_policy(hlm, route)
     exact_value = None
     if exact_be is not None:
-        tables = {name: exact_be.table(name, policies.get(name)) for name in hlm.names}
-        exact_value = float(composite_success(exact_be.mdp, hlm, plan.policy, tables))
-    comp = backend.composite_rollouts(hlm, plan.policy, policies, max(n, 300), base + 99)
-    exact_mode = cfg.estimator == "exact"
-    guaranteed = plan.value if exact_mode else (recorded["value"] if recorded else 0.0)
+        exact_value = float(composite_success(exact_be.mdp, hlm, meta, tables)) if meta is not None else 0.0
+        planned_route = list(last["route"])
+        planned_meta = _route_policy(hlm, planned_route)
+        at_last = (
+            exact_value
+            if planned_route == route
+            else (float(composite_success(exact_be.mdp, hlm, planned_meta, tables)) if planned_meta else 0.0)
+        )
+        check(last_line, "exact_success", last["exact_success"], at_last, TABLE_TOLERANCE)
+        if summary is not None:
+            check("summary.json", "exact_success", summary["exact_success"], at_last, TABLE_TOLERANCE)
+    theorem1 = exact_value is None or exact_value >= guaranteed - TABLE_TOLERANCE
+    comp = backend.composite_rollouts(
+        hlm, meta if meta is not None else MetaPolicy.deterministic(hlm, {}), policies, max(n, 300), base + 99
+    )
+    deps = config.get("dependencies")
     return {
         "run": str(out),
-        "route": list(plan.path),
+        "verified": not mismatches and theorem1,
+        "mismatches": mismatches,
+        "tolerance": {"tables": TABLE_TOLERANCE, "counts": COUNT_TOLERANCE},
+        "records": {
+            "sealed": "seal" in config,  # false: config.yaml written before vcrl sealed it (not checked by key)
+            "modules": [m["module"] for m in deps["modules"]] if deps else None,  # null: not recorded (older run)
+        },
+        "route": route,
         "guaranteed_success": guaranteed,
+        "recorded_guaranteed_success": last["guaranteed_success"],
         "guarantee": "exact for the tabular model"
-        if exact_mode
+        if not statistical
         else f"with confidence {cfg.confidence:g} (recomputed from the recorded certification rollouts)",
         "recorded_certificate": recorded,
         # the p_c behind guaranteed_success (recomputed exact infima, or the passing attempt's bounds)
-        "certified_values": certified_values(backend.spec, state, not exact_mode),
+        "certified_values": certified_values(spec, redone, statistical),
         "exact_success": exact_value,
         "fresh_check": {
             "what": "fresh rollouts drawn by vcrl verify: a separate check, not part of the run's certificate",
@@ -582,7 +791,7 @@ def verify(out: Path, rollouts: int | None = None, seed: int | None = None) -> d
         },
         "empirical_success": comp.successes / comp.rollouts,
         "rollouts": comp.rollouts,
-        "theorem1_holds": exact_value is None or exact_value >= guaranteed - 1e-9,
+        "theorem1_holds": theorem1,
         "subsystems": subs,
     }
 
@@ -595,6 +804,7 @@ def certified_model(out: Path) -> tuple[Any, dict[str, float], str]:
 
     rundir = RunDir.open(out)
     config = rundir.config()
+    rundir.check_dependencies(config)  # the spec below runs the system file's modules
     state = loop_state(rundir)
     if state is None:
         raise RunDirError(f"{out} has no completed iteration: nothing is certified yet")

@@ -1,12 +1,15 @@
 """The run directory: crash-safe, versioned records of an ICRL run, and resuming from them.
 
-    config.yaml        the fully resolved configuration (seed, versions, layout)
+    config.yaml        the fully resolved configuration (seed, versions, layout), what it depends on
+                       (`dependencies`: the sha256 of the layout text and of every module a system file
+                       imports) and its `seal` (a digest of every setting, by key)
     state.json         the checkpoint: loop state after the last complete iteration
     iterations.jsonl   one JSON line per iteration
     train.csv          the learner's diagnostics, one row per update (PPO: losses, approx_kl, ...)
     policies/          policy checkpoints, <subsystem>-<steps>.npz (sb3 trainers: .json, the sidecar of a .zip)
     summary.json       the outcome
     plots/, report.html
+    run.lock           while a command writes the directory: the pid of the process that holds its lock
 
 config.yaml, state.json, every line of iterations.jsonl and summary.json
 carry `schema_version` (RUN_SCHEMA_VERSION; their JSON Schemas are in
@@ -15,7 +18,15 @@ were versioned, is refused with one line (RunDirError), never misread; so is
 a truncated or corrupted one: every reader checks its record's fields (the
 schemas' shapes, in plain Python) and its agreement with the others (steps
 that add up, the layout's subsystems, the summary against the iterations),
-and a policy file is checked against its sha256 in state.json.
+and a policy file is checked against its sha256 in state.json.  config.yaml is
+checked against its seal, so a setting edited by hand is refused naming its key
+(`--resume` would otherwise go on with the new value), and `check_dependencies`
+refuses a run whose system file's modules have changed since it was built.
+
+One process at a time writes a run directory: `vcrl run`, `--resume`, `vcrl
+report` and `vcrl verify` hold an exclusive lock (`RunLock`, fcntl.flock on
+run.lock), and a second process is refused with one line naming the pid that
+holds it.
 
 Every write goes to a temporary file that is then renamed, so a crash at any
 moment (SIGKILL included) leaves the previous complete iteration intact.
@@ -29,9 +40,11 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import importlib.util
 import io
 import json
 import math
+import os
 from collections.abc import Callable, Collection, Mapping
 from pathlib import Path
 from typing import Any
@@ -397,6 +410,21 @@ def _trainer_name(v: Any, where: str) -> None:
         raise _Invalid(f'{where} must be "ppo", "optimal", "model-based" or "sb3:ALGORITHM", got {_show(v)}')
 
 
+def _short_digest(v: Any, where: str) -> None:
+    if not isinstance(v, str) or len(v) != SEAL_DIGITS or any(c not in "0123456789abcdef" for c in v):
+        raise _Invalid(f"{where} must be {SEAL_DIGITS} hexadecimal digits (a sha256 prefix), got {_show(v)}")
+
+
+#: The hexadecimal digits of sha256 kept per setting in config.yaml's seal (64 bits: enough to tell an edit)
+SEAL_DIGITS = 16
+
+_DEPENDENCIES = _Fields(
+    {
+        "layout_sha256": _sha256,
+        "modules": _List(_Fields({"module": _text, "file": _OrNull(_text), "sha256": _OrNull(_sha256)})),
+    }
+)
+
 _CONFIG = _Fields(
     {
         "vcrl_version": _string,
@@ -442,6 +470,9 @@ _CONFIG = _Fields(
     {
         "sb3": _Mapping(),  # an sb3:ALGORITHM trainer's hyperparameters: checked where the run is rebuilt
         "model_based": _Mapping(),  # the model-based trainer's settings: checked where the run is rebuilt
+        # what the run was built from (absent in records written before vcrl recorded it; see check_dependencies)
+        "dependencies": _DEPENDENCIES,
+        "seal": _Mapping(_short_digest),  # every setting's digest, by key (see `seal`)
     },
 )
 
@@ -493,6 +524,296 @@ def _layout_names(config: dict, where: Path) -> list[str]:
     if data.get("name") and str(data["name"]) != layout["name"]:
         raise RunDirError(f"{where} is not a valid run configuration: layout.name is not the layout text's name")
     return names
+
+
+# ---------------------------------------------------------------- what the run was built from
+
+
+def _leaves(value: Any, key: str = "") -> dict[str, Any]:
+    """A configuration's settings by dotted key ("loop.n_train"); a list, or an empty mapping, is one setting."""
+    if isinstance(value, dict) and value:
+        out: dict[str, Any] = {}
+        for k, v in value.items():
+            out.update(_leaves(v, _at(key, k)))
+        return out
+    return {key: value}
+
+
+def seal(config: Mapping[str, Any]) -> dict[str, str]:
+    """The digest of every setting of a configuration, by key: the first SEAL_DIGITS hexadecimal digits of the
+    sha256 of the value's canonical JSON (sorted keys).  schema_version (checked on its own) and the seal itself
+    are left out.  A reader recomputes it and names the keys whose digest differs: an edit of config.yaml by hand
+    is refused, never silently used by --resume."""
+    body = {k: v for k, v in config.items() if k not in ("schema_version", "seal")}
+    return {
+        k: hashlib.sha256(json.dumps(v, sort_keys=True, separators=(",", ":"), default=repr).encode()).hexdigest()[
+            :SEAL_DIGITS
+        ]
+        for k, v in _leaves(body).items()
+    }
+
+
+def config_text(config: Mapping[str, Any]) -> str:
+    """config.yaml's text: the versioned configuration, then its seal, computed on the configuration as every reader
+    will load it back (YAML turns tuples into lists, and so on)."""
+    text = yaml.safe_dump(stamp({k: v for k, v in config.items() if k != "seal"}), sort_keys=False)
+    return text + yaml.safe_dump({"seal": seal(yamlio.load(text))}, sort_keys=False)
+
+
+def _unsealed(config: Mapping[str, Any]) -> list[str]:
+    """The keys of a configuration whose value is not the one it was sealed with (added and removed ones too)."""
+    sealed = config.get("seal")
+    if sealed is None:  # written before vcrl sealed its configurations
+        return []
+    now = seal(config)
+    return sorted(k for k in now.keys() | sealed.keys() if now.get(k) != sealed.get(k))
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def module_file(name: str) -> str | None:
+    """The file module `name` is loaded from now (without running it, except its parent packages), or None for
+    built-in and frozen modules; ImportError if it cannot be found."""
+    try:
+        spec = importlib.util.find_spec(name)
+    except Exception as exc:  # a parent package that fails to import, a malformed name
+        raise ImportError(f"{type(exc).__name__}: {exc}") from None
+    if spec is None:
+        raise ImportError("no such module")
+    return spec.origin if spec.has_location else None
+
+
+def dependency_record(text: str, modules: Mapping[str, Any]) -> dict:
+    """config.yaml's `dependencies`: the sha256 of the layout text the run is built from, and the module name,
+    file and sha256 of every module of `modules` (name -> module: what a system file imports)."""
+    out = []
+    for name in sorted(modules):
+        file = getattr(modules[name], "__file__", None)
+        out.append({"module": name, "file": file, "sha256": file_sha256(file) if file else None})
+    return {"layout_sha256": hashlib.sha256(text.encode()).hexdigest(), "modules": out}
+
+
+def _dependency_problem(config: Mapping[str, Any]) -> str | None:
+    """Why the run cannot be rebuilt as it was built, or None: its layout text, or a module its system file imports,
+    is not what it was (by sha256).  A module that moved but reads the same is accepted."""
+    deps = config.get("dependencies")
+    if deps is None:  # written before vcrl recorded them
+        return None
+    if hashlib.sha256(config["layout"]["text"].encode()).hexdigest() != deps["layout_sha256"]:
+        return (
+            "config.yaml's layout.text is not the text the run was built from (its sha256 is not "
+            "dependencies.layout_sha256)"
+        )
+    for m in deps["modules"]:
+        name, recorded = m["module"], m["sha256"]
+        try:
+            file = module_file(name)
+        except ImportError as exc:
+            return f"the module {name} that the run's system file imports cannot be found now ({exc}); the run was built with {m['file']}"
+        if recorded is None:  # built in: nothing to hash
+            continue
+        if file is None:
+            return f"the module {name} is built in now; the run was built with {m['file']} (sha256 {recorded[:16]}...)"
+        try:
+            now = file_sha256(file)
+        except OSError as exc:
+            return f"cannot read {file}, the module {name} that the run's system file imports: {exc.strerror or exc}"
+        if now != recorded:
+            moved = "" if file == m["file"] else f" (the run was built with {m['file']})"
+            return (
+                f"{file}, the module {name} that the run's system file imports, has changed since the run was built"
+                f"{moved}: its sha256 is {now[:16]}..., the run recorded {recorded[:16]}...; restore it, or start a "
+                "new run"
+            )
+    return None
+
+
+def _summary_problem(summary: dict, history: list[dict], loop: dict) -> str | None:
+    """Where a summary disagrees with the iteration records it is made from (`vcrl.icrl.summary`: the last record's
+    values, the certification ledger of every record), or None; so that no edited number reaches a report."""
+    if not history:
+        return "iterations.jsonl holds no iteration (a run writes its summary after its first iteration record)"
+    last = history[-1]
+    attempts = [a for r in history for a in r["certifications"]]
+    expect: list[tuple[tuple[str, ...], Any]] = [
+        (("guaranteed_success",), last["guaranteed_success"]),
+        (("exact_success",), last["exact_success"]),
+        (("predicted_success",), last["predicted_success"]),
+        (("planned_success",), last["planned_success"]),
+        (("empirical_success",), last["empirical_success"]),
+        (("path",), last.get("guaranteed_route") or last["route"]),
+        (("certification_steps",), sum(a["steps"] for a in attempts)),
+        (("confidence",), loop["confidence"] if loop["estimator"] == "rollouts" else None),
+    ]
+    for n in summary["subsystems"]:
+        rec = last["subsystems"][n]
+        expect += [(("subsystems", n, k), rec[k]) for k in ("exact", "estimate", "optimal", "steps", "capped")]
+        expect.append((("subsystems", n, "requirement"), last["requirements"].get(n)))
+        ratio = rec["exact"] / rec["optimal"] if rec["exact"] is not None and rec["optimal"] else None
+        expect.append((("subsystems", n, "optimality_ratio"), ratio))
+    if summary["certification"] is not None:
+        expect += [
+            (("certification", "attempts"), len(attempts)),
+            (("certification", "steps"), sum(a["steps"] for a in attempts)),
+            (("certification", "alpha_spent"), attempts[-1]["alpha_spent"] if attempts else 0.0),
+        ]
+    for key, want in expect:
+        have: Any = summary
+        for part in key:
+            have = have[part]
+        if _difference(have, want) is not None:
+            return f"its {'.'.join(key)} is {_show(have)}, the last line of iterations.jsonl gives {_show(want)}"
+    return None
+
+
+# ---------------------------------------------------------------- one process at a time
+
+LOCK_FILE = "run.lock"
+
+
+def _holder(fd: int) -> str:
+    try:
+        os.lseek(fd, 0, os.SEEK_SET)
+        text = os.read(fd, 64).decode("ascii", "replace").strip()
+    except OSError:
+        text = ""
+    return f"pid {text}" if text.isdecimal() else "another process (its pid not yet written)"
+
+
+class RunLock:
+    """An exclusive lock on a run directory: fcntl.flock on DIR/run.lock, which holds the holder's pid while it is
+    held and is removed on release (also on an exception or Ctrl-C, as the `with` block unwinds; if the process is
+    killed, the kernel releases the lock and the next holder takes the file over).  `acquire` never waits: a
+    directory in use raises RunDirError naming the pid.  `required=False` (a reader such as verify) goes on unlocked
+    where the lock file cannot be made (a read-only directory)."""
+
+    def __init__(self, directory: str | Path, required: bool = True):
+        self.path = Path(directory) / LOCK_FILE
+        self.required = required
+        self._fd: int | None = None
+
+    def __enter__(self) -> RunLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def _cannot(self, exc: OSError) -> RunDirError | None:
+        if not self.required:
+            return None
+        return RunDirError(f"cannot lock the run directory {self.path.parent}: {exc.strerror or exc}")
+
+    def acquire(self) -> None:
+        try:
+            import fcntl
+        except ImportError:  # no flock on this platform: the directory is not locked
+            return
+        for _ in range(100):
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as exc:
+                error = self._cannot(exc)
+                if error is None:
+                    return
+                raise error from None
+            try:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    raise RunDirError(
+                        f"{self.path.parent}: run directory in use by {_holder(fd)} (another vcrl command holds its "
+                        "lock); try again once it has ended"
+                    ) from None
+                except OSError as exc:  # a file system without locks
+                    error = self._cannot(exc)
+                    if error is None:
+                        os.close(fd)
+                        return
+                    raise error from None
+                try:
+                    same = os.path.samestat(os.fstat(fd), os.stat(self.path))
+                except FileNotFoundError:
+                    same = False
+                if same:
+                    os.ftruncate(fd, 0)
+                    os.write(fd, f"{os.getpid()}\n".encode())
+                    self._fd = fd
+                    return
+            except BaseException:
+                os.close(fd)
+                raise
+            os.close(fd)  # its holder released and removed the file after we opened it: lock the one there now
+        raise RunDirError(f"cannot lock the run directory {self.path.parent}: {self.path} keeps being replaced")
+
+    def release(self) -> None:
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        try:  # removed while still held, so that no one locks a file that is no longer there
+            if os.path.samestat(os.fstat(fd), os.stat(self.path)):
+                self.path.unlink()
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+
+
+# ---------------------------------------------------------------- the records' agreement
+
+
+def _difference(a: Any, b: Any, where: str = "") -> tuple[str, Any, Any] | None:
+    """The first place where two JSON values differ (its dotted path and both values), or None."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in [*a, *(k for k in b if k not in a)]:
+            if k not in a or k not in b:
+                return _at(where, k), a.get(k, "(absent)"), b.get(k, "(absent)")
+            d = _difference(a[k], b[k], _at(where, k))
+            if d is not None:
+                return d
+        return None
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b)):
+            d = _difference(x, y, f"{where}[{i}]")
+            if d is not None:
+                return d
+        return None
+    same = a == b and type(a) is type(b)
+    return None if same else (where or "the record", a, b)
+
+
+def _records_problem(state: dict, records: list[dict]) -> str | None:
+    """Where iterations.jsonl and state.json, which the loop writes from the same checkpoint, disagree (or None):
+    iterations.jsonl is state.json's history line by line, and state.json's subsystems are its last record's."""
+    history = state["history"]
+    if len(records) != len(history):
+        return (
+            f"iterations.jsonl holds {len(records)} iterations, state.json's history {len(history)} (a file cut short "
+            "or edited; `vcrl run --resume` rewrites iterations.jsonl from state.json)"
+        )
+    for r, h in zip(records, history):
+        d = _difference(r, h)
+        if d is not None:
+            return (
+                f"iteration {h['iteration']} of iterations.jsonl is not state.json's: {d[0]} is {_show(d[1])} in "
+                f"iterations.jsonl, {_show(d[2])} in state.json"
+            )
+    if history:
+        last = history[-1]["subsystems"]
+        for n, rec in state["subsystems"].items():
+            for k in ("exact", "exact_mean", "estimate", "optimal"):
+                if _difference(rec[k], last[n][k]) is not None:
+                    return (
+                        f"state.json's subsystems.{n}.{k} is {_show(rec[k])}, its last iteration record's "
+                        f"{_show(last[n][k])}"
+                    )
+    passed = [a for r in history for a in r["certifications"] if a["passed"]]
+    certified = passed[-1]["value"] if passed else 0.0
+    if _difference(state["certified"], certified) is not None:
+        return f"state.json's certified is {_show(state['certified'])}, its passing certification attempt's {_show(certified)}"
+    return None
 
 
 def _check_names(what: str, found: Collection[str], names: Collection[str], exact: bool = True) -> None:
@@ -655,6 +976,7 @@ class RunDir:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        self._lock: RunLock | None = None  # held from `create(..., hold=True)` until `release`
 
     @property
     def policy_dir(self) -> Path:
@@ -673,16 +995,42 @@ class RunDir:
             raise RunDirError(f"cannot create the run directory {path}: {above} is not a directory")
 
     @classmethod
-    def create(cls, path: str | Path, config: dict) -> RunDir:
+    def create(cls, path: str | Path, config: dict, hold: bool = False) -> RunDir:
+        """Make the directory and write config.yaml (sealed) under the directory's lock; with `hold`, the lock is
+        kept until `release` (the run that fills the directory), else released at once."""
         run = cls(path)
         cls.check_new(run.path)
         try:
             run.policy_dir.mkdir(parents=True, exist_ok=True)
             (run.path / "plots").mkdir(exist_ok=True)
-            write_atomic(run.path / "config.yaml", yaml.safe_dump(stamp(config), sort_keys=False))
         except OSError as exc:
             raise RunDirError(f"cannot create the run directory {run.path}: {exc.strerror or exc}") from None
+        lock = run.lock()
+        lock.acquire()
+        try:
+            cls.check_new(run.path)  # another process may have made a run here since the first check
+            write_atomic(run.path / "config.yaml", config_text(config))
+        except OSError as exc:
+            lock.release()
+            raise RunDirError(f"cannot create the run directory {run.path}: {exc.strerror or exc}") from None
+        except BaseException:
+            lock.release()
+            raise
+        if hold:
+            run._lock = lock
+        else:
+            lock.release()
         return run
+
+    def lock(self, required: bool = True) -> RunLock:
+        """The directory's exclusive lock (a context manager; see RunLock)."""
+        return RunLock(self.path, required)
+
+    def release(self) -> None:
+        """Release the lock `create(..., hold=True)` took (nothing if none is held)."""
+        lock, self._lock = self._lock, None
+        if lock is not None:
+            lock.release()
 
     @classmethod
     def open(cls, path: str | Path) -> RunDir:
@@ -719,7 +1067,23 @@ class RunDir:
         config = check_version(data, p)
         _valid(_CONFIG, config, p, "run configuration")
         _layout_names(config, p)
+        changed = _unsealed(config)
+        if changed:
+            shown = ", ".join(changed[:4]) + (f" and {len(changed) - 4} more" if len(changed) > 4 else "")
+            one = len(changed) == 1
+            raise RunDirError(
+                f"{p} has been edited since the run was created: {shown} {'is' if one else 'are'} not the "
+                f"{'value' if one else 'values'} it was sealed with; restore {'it' if one else 'them'}, or start a new "
+                f"run with these settings (vcrl run LAYOUT --config {p})"
+            )
         return config
+
+    def check_dependencies(self, config: dict | None = None) -> None:
+        """Raise RunDirError unless the layout text and every module the run's system file imports are what the run
+        was built from (config.yaml's `dependencies`, by sha256); before anything rebuilds the run from them."""
+        problem = _dependency_problem(self.config() if config is None else config)
+        if problem:
+            raise RunDirError(f"{self.path}: {problem}")
 
     def subsystem_names(self) -> list[str]:
         """The subsystems of the run's layout, in order (from config.yaml)."""
@@ -735,6 +1099,7 @@ class RunDir:
         """The last checkpoint, or None if the run never finished an iteration."""
         p = self.path / "state.json"
         if not p.exists():
+            self._no_checkpoint_left()
             return None
         state = check_version(self._json("state.json"), p)
         _valid(_STATE, state, p, "checkpoint")
@@ -745,6 +1110,41 @@ class RunDir:
             raise RunDirError(f"{p} is not a valid checkpoint: {exc}") from None
         return state
 
+    def _no_checkpoint_left(self) -> None:
+        """Raise RunDirError when state.json is missing but files written after a committed checkpoint are there:
+        iterations.jsonl or summary.json (written after state.json), or train.csv rows of iteration 2 or later (a
+        crash can leave rows of the first, uncommitted iteration only).  Resuming would start the run again."""
+        p = self.path / "state.json"
+        after = [n for n in ("iterations.jsonl", "summary.json") if (self.path / n).exists()]
+        try:
+            rows = csv.DictReader(io.StringIO(self._text("train.csv"))) if (self.path / "train.csv").exists() else []
+            if any(str(r.get("iteration") or "0").isdecimal() and int(r["iteration"]) > 1 for r in rows):
+                after.append("train.csv rows of iterations after the first")
+        except (RunDirError, csv.Error):  # an unreadable train.csv is its own reader's to report
+            pass
+        if after:
+            raise RunDirError(
+                f"{p} is missing, but {' and '.join(after)} {'is' if len(after) == 1 else 'are'} there: the run's "
+                "checkpoint was removed; restore state.json (a resume would start the run again)"
+            )
+
+    def records(self) -> tuple[dict, list[dict], dict | None]:
+        """state.json, iterations.jsonl and summary.json, each checked (`state`, `iterations`, `summary`) and
+        checked against each other: iterations.jsonl is state.json's history, the summary that of the last
+        iteration.  RunDirError if there is no checkpoint, or if they disagree."""
+        state = self.state()
+        if state is None:
+            raise RunDirError(f"{self.path} has no completed iteration (no state.json)")
+        if not (self.path / "iterations.jsonl").exists():
+            raise RunDirError(
+                f"{self.path / 'iterations.jsonl'} is missing (state.json records {state['iteration']} iterations)"
+            )
+        records = self.iterations()
+        problem = _records_problem(state, records)
+        if problem:
+            raise RunDirError(f"{self.path}: {problem}")
+        return state, records, self.summary()
+
     def summary(self) -> dict | None:
         """summary.json, or None if the run has not written one; checked against config.yaml and iterations.jsonl."""
         p = self.path / "summary.json"
@@ -754,7 +1154,8 @@ class RunDir:
         _valid(_SUMMARY, summary, p, "run summary")
         config = self.config()
         names = _layout_names(config, self.path / "config.yaml")
-        records = [r for r in self.iterations() if r["iteration"] > 0]
+        history = self.iterations()
+        records = [r for r in history if r["iteration"] > 0]
         loop = config["loop"]
         problems = [
             set(summary["subsystems"]) != set(names)
@@ -771,7 +1172,7 @@ class RunDir:
             and summary["total_steps"] != records[-1]["total_steps"]
             and f"its total_steps {summary['total_steps']} are not those of the last line of iterations.jsonl",
         ]
-        problem = next((x for x in problems if x), None)
+        problem = next((x for x in problems if x), None) or _summary_problem(summary, history, loop)
         if problem:
             raise RunDirError(f"{p} does not fit the run: {problem}")
         return summary

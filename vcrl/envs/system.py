@@ -39,7 +39,8 @@ model, verification from rollouts (`vcrl.envs.statistical`).  Every problem rais
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -124,15 +125,32 @@ def _keys(data: Any, known: set[str], what: str, source: str) -> Mapping:
     return data
 
 
+_RECORDING: list[dict[str, Any]] = []  # the open `recording_imports` blocks
+
+
+@contextmanager
+def recording_imports() -> Iterator[dict[str, Any]]:
+    """Within the block, every module `import_path` imports, by name (a run records their files' sha256)."""
+    modules: dict[str, Any] = {}
+    _RECORDING.append(modules)
+    try:
+        yield modules
+    finally:
+        _RECORDING.remove(modules)
+
+
 def import_path(path: Any, what: str, source: str) -> Callable:
     """The callable at 'package.module:name' (one line naming `what` if it cannot be imported)."""
     if not isinstance(path, str) or ":" not in path:
         raise SystemFileError(f"{source}: {what} must be an import path 'package.module:function', got {path!r}")
     module, _, name = path.partition(":")
     try:
-        obj = getattr(importlib.import_module(module), name)
+        loaded = importlib.import_module(module)
+        obj = getattr(loaded, name)
     except (ImportError, AttributeError) as exc:
         raise SystemFileError(f"{source}: {what} {path!r} cannot be imported ({type(exc).__name__}: {exc})") from None
+    for modules in _RECORDING:
+        modules.setdefault(module, loaded)
     if not callable(obj):
         raise SystemFileError(f"{source}: {what} {path!r} is not callable")
     return obj
