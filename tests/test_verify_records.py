@@ -8,9 +8,10 @@ verify"); a run whose records are untouched exits 0.  Every case also checks tha
 
 The old verify read neither summary.json nor iterations.jsonl, and compared nothing: each edit below that it could
 see at all, it printed and exited 0 ("Theorem 1 holds"), e.g. a summary.json guaranteed value of 0.999 (which the
-report then rendered), or an edited predicate module (it recomputed 0.70 against the recorded 0.99 and said
-"Theorem 1 holds").  The expected values here come from the records the run wrote, from gymnasium's own
-FrozenLake transition table with a dynamic programme written in this file, or from the edits themselves.
+report then rendered), or an edited predicate module (it rebuilt the regions from the edited predicate, printed a
+recomputed value that was not the recorded one, and said "Theorem 1 holds").  The expected values here come from
+the records the run wrote, from gymnasium's own FrozenLake transition table with a dynamic programme written in this
+file, or from the edits themselves.
 """
 
 from __future__ import annotations
@@ -170,6 +171,15 @@ def test_summary_unreadable(lake, tmp_path, how, needle):
     }
     p.write_text(new[how])
     refused(run, "summary.json", needle)
+
+
+def test_summary_missing_from_a_finished_run(lake, tmp_path):
+    run = copy(lake, tmp_path)
+    (run / "summary.json").unlink()
+    refused(run, "summary.json is missing", "state.json records the run as satisfied", "--resume")
+    rc, _, err = main_inprocess("run", "--resume", run, "--no-report")  # which writes it again, as it was
+    assert rc == 0, err
+    assert load(run / "summary.json") == load(lake.run / "summary.json")
 
 
 def test_iterations_truncated_inside_a_line(lake, tmp_path):

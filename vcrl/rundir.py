@@ -1131,7 +1131,8 @@ class RunDir:
     def records(self) -> tuple[dict, list[dict], dict | None]:
         """state.json, iterations.jsonl and summary.json, each checked (`state`, `iterations`, `summary`) and
         checked against each other: iterations.jsonl is state.json's history, the summary that of the last
-        iteration.  RunDirError if there is no checkpoint, or if they disagree."""
+        iteration, with the checkpoint's status (a finished run has a summary; an interrupted one has none).
+        RunDirError if there is no checkpoint, or if they disagree."""
         state = self.state()
         if state is None:
             raise RunDirError(f"{self.path} has no completed iteration (no state.json)")
@@ -1143,7 +1144,18 @@ class RunDir:
         problem = _records_problem(state, records)
         if problem:
             raise RunDirError(f"{self.path}: {problem}")
-        return state, records, self.summary()
+        summary = self.summary()
+        if summary is None and state["status"] is not None:
+            raise RunDirError(
+                f"{self.path / 'summary.json'} is missing, but state.json records the run as {state['status']} (it "
+                "was stopped before it wrote its summary: `vcrl run --resume` writes it)"
+            )
+        if summary is not None and summary["status"] != state["status"]:
+            raise RunDirError(
+                f"{self.path / 'summary.json'} does not fit the run: its status is {summary['status']}, state.json's "
+                f"{state['status']}"
+            )
+        return state, records, summary
 
     def summary(self) -> dict | None:
         """summary.json, or None if the run has not written one; checked against config.yaml and iterations.jsonl."""
