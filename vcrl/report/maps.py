@@ -162,7 +162,10 @@ def render_layout(layout: str | Path | Layout) -> str:
     for cell, k in sorted(key.items(), key=lambda kv: (kv[0][1], kv[0][0])):
         what = CELLS[lay.char(*cell)][0]
         out.append(f"  {k}  {coords[cell]:<{cw}}  {what:<5}  {', '.join(marks[cell])}")
-    out.append("subsystems (entry -> exit cells as (x, y), with their directions):")
+    out.append(
+        "subsystems (entry -> exit cells as (x, y), with their directions; an entry keeps only the states where the"
+        " subsystem can be entered: the start, or where a predecessor exits):"
+    )
     width = max(len(n) for n in lay.names)
     for name in lay.names:
         c = lay.subsystem(name)
