@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 
 import gymnasium
@@ -18,7 +19,7 @@ import numpy as np
 import pytest
 import yaml
 from reach_oracle import toy_text_reach
-from test_icrl_common import REPO, main_inprocess, read_summary, write_yaml
+from test_icrl_common import REPO, main_inprocess, read_summary, run_vcrl, write_yaml
 
 FROZENLAKE = REPO / "examples" / "frozenlake.yaml"
 HOLES_8X8 = [19, 29, 35, 41, 42, 46, 49, 52, 54, 59]
@@ -381,6 +382,8 @@ def test_the_empirical_check_runs_in_the_real_environment_and_a_contradiction_en
     # vcrl verify's fresh check goes through the same rollouts: in the real environment too
     fresh = experiment.verify(out)
     assert abs(fresh["empirical_success"] - truth) <= 4.5 * math.sqrt(truth * (1 - truth) / fresh["rollouts"]) + 1e-3
+    # the records verify (the run's contradiction check recomputed from its counts agrees), and say contradicted
+    assert fresh["verified"] and fresh["status"] == "contradicted", fresh["mismatches"]
 
 
 def test_real_rollouts_match_frozenlake_and_minigrid_with_slip(tmp_path):
@@ -513,3 +516,29 @@ def test_a_final_record_without_an_empirical_check_gets_a_fresh_one():
     assert len(drawn) == 1 and state.estimation_steps == steps + 7
     assert record["empirical_success"]["successes"] == n - 1 and record["empirical_success"]["rollouts"] == n
     assert record["contradiction_check"]["fresh"] and state.status == "satisfied"  # 299/300 is no contradiction
+
+
+def test_verify_does_not_verify_a_satisfied_run_its_fresh_check_contradicts(tmp_path, factories):
+    """The environment changes after a satisfied run, in a module the system file does not name (so no recorded
+    hash covers it) and beyond what the fidelity check sees (after 8 steps): `vcrl verify`'s fresh check runs in
+    the real environment, contradicts the guarantee at the loop's stringent level, and verify exits 1 naming it.
+    Before, verify compared nothing with its fresh check and exited 0."""
+    params = f"fid_params_{tmp_path.name.replace('-', '_')}"
+    (tmp_path / f"{params}.py").write_text("Q = 0.0\n")
+    (tmp_path / f"{factories}_late.py").write_text(
+        f"import {params} as params\nfrom {factories} import teleporting\n\n\n"
+        "def late(map_name):\n    return teleporting(q=params.Q, after=8, map_name=map_name)\n"
+    )
+    path = frozen_file(tmp_path, f"{factories}_late:late", {"map_name": "8x8"}, name="late", fidelity={"steps": 5})
+    out = tmp_path / "run"
+    env = {"PYTHONPATH": f"{REPO}{os.pathsep}{tmp_path}"}
+    r = run_vcrl("run", path, "--trainer", "optimal", "--out", out, "--json", "--no-report", env=env)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["status"] == "satisfied"
+    assert run_vcrl("verify", out, env=env).returncode == 0  # the environment as it was: the run verifies
+    (tmp_path / f"{params}.py").write_text("Q = 0.5\n")  # now the agent is sent back to the start, late
+    r = run_vcrl("verify", out, "--json", env=env)
+    assert r.returncode == 1, r.stderr
+    report = json.loads(r.stdout)
+    assert not report["verified"] and report["empirical_success"] < 0.1
+    assert any("contradicted by vcrl verify's fresh check" in str(m["recomputed"]) for m in report["mismatches"])

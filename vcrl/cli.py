@@ -312,6 +312,11 @@ def cmd_verify(args) -> int:
         f"fresh check (not part of the certificate): empirical {out['empirical_success']:.4f} "
         f"from {out['rollouts']} new rollouts"
     )
+    if out["status"] == "contradicted":
+        con.print(
+            "the run ended contradicted: its final empirical check contradicted the guarantee, which holds for a "
+            "model that does not stand for the environment (summary.json's reason)"
+        )
     rec = out["recorded_certificate"]
     if rec is not None:
         con.print(

@@ -588,11 +588,11 @@ def _verify(rundir: RunDir, rollouts: int | None, seed: int | None) -> dict:
     from vcrl.hlm.planning import MetaPolicy, evaluate
     from vcrl.icrl import certificate_value, certified_values, derive_seed, planned
     from vcrl.icrl.backend import exact_backend
-    from vcrl.icrl.loop import hlm_certificate_value
+    from vcrl.icrl.loop import CONTRADICTION_ALPHA, hlm_certificate_value
     from vcrl.properties import Reach
     from vcrl.verify import composite_success, subsystem_success
     from vcrl.verify.certify import SubsystemCertificate, attempt_alpha
-    from vcrl.verify.estimate import subsystem_confidence
+    from vcrl.verify.estimate import clopper_pearson_upper, subsystem_confidence
 
     out = rundir.path
     config = rundir.config()
@@ -772,12 +772,36 @@ def _verify(rundir: RunDir, rollouts: int | None, seed: int | None) -> dict:
         if summary is not None:
             check("summary.json", "exact_success", summary["exact_success"], at_last, TABLE_TOLERANCE)
     theorem1 = exact_value is None or exact_value >= guaranteed - TABLE_TOLERANCE
+    # the run's own contradiction check (ICRL._satisfied), recomputed from its counts, and the status it decided
+    check_rec = last.get("contradiction_check")
+    if check_rec is not None:
+        upper = float(clopper_pearson_upper(check_rec["successes"], check_rec["rollouts"], check_rec["confidence"]))
+        check(last_line, "contradiction_check.upper", check_rec["upper"], upper, COUNT_TOLERANCE)
+        check(last_line, "contradiction_check.contradicted", check_rec["contradicted"], upper < guaranteed, None)
+        if summary is not None and summary["status"] in ("satisfied", "contradicted"):
+            status = "contradicted" if upper < guaranteed else "satisfied"
+            check("summary.json", "status", summary["status"], status, None)
     comp = backend.composite_rollouts(
         hlm, meta if meta is not None else MetaPolicy.deterministic(hlm, {}), policies, max(n, 300), base + 99
     )
+    # the fresh check is one more look: where it contradicts a `satisfied` run's guarantee at the loop's stringent
+    # level (in the real environment, for a system with a model), the run does not verify
+    fresh_upper = float(clopper_pearson_upper(comp.successes, comp.rollouts, 1.0 - CONTRADICTION_ALPHA))
+    if summary is not None and summary["status"] == "satisfied" and fresh_upper < guaranteed:
+        mismatches.append(
+            {
+                "record": "summary.json",
+                "field": "guaranteed_success",
+                "recorded": guaranteed,
+                "recomputed": f"contradicted by vcrl verify's fresh check: {comp.successes} of {comp.rollouts} "
+                f"composite rollouts, at most {fresh_upper:.6g} with confidence 1 - {CONTRADICTION_ALPHA:g}",
+                "tolerance": None,
+            }
+        )
     deps = config.get("dependencies")
     return {
         "run": str(out),
+        "status": summary["status"] if summary is not None else None,
         "verified": not mismatches and theorem1,
         "mismatches": mismatches,
         "tolerance": {"tables": TABLE_TOLERANCE, "counts": COUNT_TOLERANCE},
