@@ -411,6 +411,38 @@ def test_resume_after_a_kill_before_the_last_labyrinth_started(transfer, tmp_pat
     assert (copy / old["run"] / "summary.json").is_file()
 
 
+def test_resume_after_a_kill_right_after_the_last_run_directory_was_made(transfer, tmp_path):
+    """Killed between RunDir.create (config.yaml, policies/ and plots/) and the row: nothing was committed, so the
+    rerun starts that labyrinth afresh.  Before, the plots/ directory made it refuse ("holds a run that
+    transfer.json does not record") on every rerun."""
+    out, record, _ = transfer
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    data = json.loads((copy / "transfer.json").read_text())
+    del data["labyrinths"][3]
+    (copy / "transfer.json").write_text(json.dumps(data))
+    run = copy / record["labyrinths"][3]["run"]
+    config = (run / "config.yaml").read_text()
+    shutil.rmtree(run)
+    for sub in ("policies", "plots"):  # what RunDir.create leaves before the first checkpoint
+        (run / sub).mkdir(parents=True)
+    (run / "config.yaml").write_text(config)
+    again = run_transfer(load_sequence(SEQUENCE), copy, seed=0)
+    assert again["labyrinths"][3]["status"] == "satisfied"
+    assert again["labyrinths"][3]["route"] == record["labyrinths"][3]["route"]
+
+
+def test_a_second_transfer_on_the_same_directory_is_refused(transfer, tmp_path):
+    from vcrl.rundir import RunDirError, RunLock
+
+    out, _, _ = transfer
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    with RunLock(copy), pytest.raises(RunDirError, match="in use by pid"):
+        run_transfer(load_sequence(SEQUENCE), copy, seed=0)
+    assert not (copy / "run.lock").exists()  # released with the holder
+
+
 def test_a_run_directory_without_its_row_is_not_overwritten(transfer, tmp_path):
     """Row 4 gone but its finished run directory still there: that is not a state run_transfer leaves behind (the
     row is written before the run directory), so it refuses rather than deleting the run."""

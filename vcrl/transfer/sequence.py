@@ -54,7 +54,7 @@ from vcrl import jsonio, yamlio
 from vcrl.atomic import write_atomic
 from vcrl.fields import check_keys
 from vcrl.icrl.loop import STATUSES
-from vcrl.rundir import RunDir, check_version, stamp
+from vcrl.rundir import RunDir, RunLock, check_version, stamp
 from vcrl.transfer.library import Library, LibraryEntry, LibraryError
 
 RECORD = "transfer.json"
@@ -426,96 +426,98 @@ def run_transfer(
     if ((user.get("env") or {}).get("observation")) != "local":
         raise TransferError(f"{sequence.source}: the sequence's config must set env observation: local")
     out.mkdir(parents=True, exist_ok=True)
-    library = Library.at(out / "library")
-    rows: list[dict] = record["labyrinths"]
-    for k, path in enumerate(sequence.labyrinths, 1):
-        config = experiment.resolve(str(path), user, seed, None)
-        label = config["layout"]["name"]
-        run_path = out / f"{k}-{label}"
-        row = rows[k - 1] if len(rows) >= k else None
-        if row is not None and row["labyrinth"] != label:
-            raise TransferError(
-                f"{out / RECORD} has {row['labyrinth']} as labyrinth {k}; the sequence now has {label} there: "
-                "choose another --out"
+    with RunLock(out):  # one transfer at a time writes `out` (a second one is refused naming the pid)
+        library = Library.at(out / "library")
+        rows: list[dict] = record["labyrinths"]
+        for k, path in enumerate(sequence.labyrinths, 1):
+            config = experiment.resolve(str(path), user, seed, None)
+            label = config["layout"]["name"]
+            run_path = out / f"{k}-{label}"
+            row = rows[k - 1] if len(rows) >= k else None
+            if row is not None and row["labyrinth"] != label:
+                raise TransferError(
+                    f"{out / RECORD} has {row['labyrinth']} as labyrinth {k}; the sequence now has {label} there: "
+                    "choose another --out"
+                )
+            if row is not None and row.get("status") is not None:
+                emit({"event": "transfer_skip", "labyrinth": label, "row": row})
+                continue
+            if row is None or not (run_path / "state.json").exists():
+                if run_path.exists():  # created, but nothing committed (killed before the first checkpoint)
+                    if {p.name for p in run_path.iterdir()} - {"config.yaml", "policies", "plots", "run.lock"}:
+                        raise TransferError(f"{run_path} holds a run that {out / RECORD} does not record")
+                    shutil.rmtree(run_path)
+                backend, icrl_cfg = experiment.build(config)
+                rundir = RunDir.create(run_path, config)
+                loop = ICRL(backend, icrl_cfg, rundir, on_event)
+                state = loop.initial_state()
+                reused, refused, policies = adopt(library, backend, loop, state)
+                for name, reason in refused.items():
+                    emit({"event": "transfer_refused", "labyrinth": label, "subsystem": name, "reason": reason})
+                _, plan = planned(backend.spec, state)
+                finite = Capability.FINITE_ENTRY in backend.capabilities
+                row = {
+                    "labyrinth": label,
+                    "file": str(path),
+                    "run": run_path.name,
+                    "status": None,
+                    "reused_available": reused,
+                    "refused": refused,
+                    "planned_before_steps": {
+                        "value": plan.value,
+                        "route": list(plan.path),
+                        "environment_steps": 0,
+                        # the paper's prediction: the library's point estimates along the planned route
+                        "predicted": float(np.prod([state.subsystems[n].estimate for n in plan.path])),
+                        # sampled entry regions (the ball): library bounds of the local models under the sampled entry
+                        # distributions, so this HLM value holds for those distributions only, not Theorem 1's infimum
+                        "holds_for": "every entry state" if finite else "the sampled entry distributions only",
+                    },
+                }
+                rows[k - 1 : k] = [row]
+                _write_record(out, record)  # first: a run directory without a row is never left behind
+                rundir.checkpoint(state, policies, backend)  # the reused policies, committed before any step
+                emit({"event": "transfer_start", "labyrinth": label, "row": row})
+                emit({"event": "start", "out": str(run_path), "config": config})
+            else:
+                emit({"event": "transfer_resume", "labyrinth": label})
+                emit({"event": "start", "out": str(run_path), "config": config})
+                loop, resumed_state, rundir = experiment.resumed(run_path, on_event)
+                assert resumed_state is not None
+                state, backend = resumed_state, loop.backend
+            state = loop.run(state)
+            summary = experiment.finish(loop, state, rundir)
+            adopted = {n: v["steps"] for n, v in state.inherited.items()}  # the checkpoint's record of what was reused
+            added = update_library(library, backend, loop, state, label, k, adopted)
+            last = state.history[-1]
+            route = list(summary["path"])
+            trained = sorted(n for n, r in state.subsystems.items() if r.steps > adopted.get(n, 0))
+            row.update(
+                {
+                    "status": summary["status"],
+                    "route": route,
+                    "trained": trained,
+                    "reused": [n for n in route if n in adopted and n not in trained],
+                    "training_steps": state.total_steps,
+                    "estimation_steps": state.estimation_steps,
+                    "guaranteed_success": summary["guaranteed_success"],
+                    "exact_success": last.get("exact_success"),
+                    "empirical_success": last.get("empirical_success"),
+                    "wall_time_s": state.elapsed_s,
+                    # sampled entry sets (the continuous labyrinth): the fresh composite rollouts that granted it
+                    "end_to_end": next(
+                        (a["end_to_end"] for a in state.certifications() if a["passed"] and "end_to_end" in a), None
+                    ),
+                    "library_added": added,
+                    "trained_in": {
+                        n: (state.inherited[n]["trained_in"] if n in adopted and n not in trained else label)
+                        for n in route
+                    },
+                }
             )
-        if row is not None and row.get("status") is not None:
-            emit({"event": "transfer_skip", "labyrinth": label, "row": row})
-            continue
-        if row is None or not (run_path / "state.json").exists():
-            if run_path.exists():  # created, but nothing committed (killed before the first checkpoint)
-                if {p.name for p in run_path.iterdir()} - {"config.yaml", "policies"}:
-                    raise TransferError(f"{run_path} holds a run that {out / RECORD} does not record")
-                shutil.rmtree(run_path)
-            backend, icrl_cfg = experiment.build(config)
-            rundir = RunDir.create(run_path, config)
-            loop = ICRL(backend, icrl_cfg, rundir, on_event)
-            state = loop.initial_state()
-            reused, refused, policies = adopt(library, backend, loop, state)
-            for name, reason in refused.items():
-                emit({"event": "transfer_refused", "labyrinth": label, "subsystem": name, "reason": reason})
-            _, plan = planned(backend.spec, state)
-            finite = Capability.FINITE_ENTRY in backend.capabilities
-            row = {
-                "labyrinth": label,
-                "file": str(path),
-                "run": run_path.name,
-                "status": None,
-                "reused_available": reused,
-                "refused": refused,
-                "planned_before_steps": {
-                    "value": plan.value,
-                    "route": list(plan.path),
-                    "environment_steps": 0,
-                    # the paper's prediction: the library's point estimates along the planned route
-                    "predicted": float(np.prod([state.subsystems[n].estimate for n in plan.path])),
-                    # sampled entry regions (the ball): library bounds of the local models under the sampled entry
-                    # distributions, so this HLM value holds for those distributions only, not Theorem 1's infimum
-                    "holds_for": "every entry state" if finite else "the sampled entry distributions only",
-                },
-            }
-            rows[k - 1 : k] = [row]
-            _write_record(out, record)  # first: a run directory without a row is never left behind
-            rundir.checkpoint(state, policies, backend)  # the reused policies, committed before any step
-            emit({"event": "transfer_start", "labyrinth": label, "row": row})
-            emit({"event": "start", "out": str(run_path), "config": config})
-        else:
-            emit({"event": "transfer_resume", "labyrinth": label})
-            emit({"event": "start", "out": str(run_path), "config": config})
-            loop, resumed_state, rundir = experiment.resumed(run_path, on_event)
-            assert resumed_state is not None
-            state, backend = resumed_state, loop.backend
-        state = loop.run(state)
-        summary = experiment.finish(loop, state, rundir)
-        adopted = {n: v["steps"] for n, v in state.inherited.items()}  # the checkpoint's record of what was reused
-        added = update_library(library, backend, loop, state, label, k, adopted)
-        last = state.history[-1]
-        route = list(summary["path"])
-        trained = sorted(n for n, r in state.subsystems.items() if r.steps > adopted.get(n, 0))
-        row.update(
-            {
-                "status": summary["status"],
-                "route": route,
-                "trained": trained,
-                "reused": [n for n in route if n in adopted and n not in trained],
-                "training_steps": state.total_steps,
-                "estimation_steps": state.estimation_steps,
-                "guaranteed_success": summary["guaranteed_success"],
-                "exact_success": last.get("exact_success"),
-                "empirical_success": last.get("empirical_success"),
-                "wall_time_s": state.elapsed_s,
-                # sampled entry sets (the continuous labyrinth): the fresh composite rollouts that granted it
-                "end_to_end": next(
-                    (a["end_to_end"] for a in state.certifications() if a["passed"] and "end_to_end" in a), None
-                ),
-                "library_added": added,
-                "trained_in": {
-                    n: (state.inherited[n]["trained_in"] if n in adopted and n not in trained else label) for n in route
-                },
-            }
-        )
-        _write_record(out, record)
-        emit({"event": "transfer_done", "labyrinth": label, "row": row})
-    return record
+            _write_record(out, record)
+            emit({"event": "transfer_done", "labyrinth": label, "row": row})
+        return record
 
 
 def open_record(out: str | Path) -> dict:
