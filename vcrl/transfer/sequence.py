@@ -32,8 +32,8 @@ its exact local bound, with rollouts only those of the passing (final)
 certification, with its bound and counts, charged the alpha shares of
 every attempt of the run that certified it.
 
-transfer.json (atomic, versioned) has one row per labyrinth; a killed
-`vcrl transfer` resumes: a finished labyrinth is skipped (its library
+transfer.json (atomic, versioned) has one row per labyrinth; one process at
+a time writes OUT (`vcrl.rundir.RunLock`); a killed `vcrl transfer` resumes: a finished labyrinth is skipped (its library
 update redone, which is idempotent), an interrupted one resumes from its
 run directory, whose state.json holds the reused policies from the start.
 """
