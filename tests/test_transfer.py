@@ -388,14 +388,20 @@ def test_resume_after_the_run_finished_but_before_its_row(transfer, tmp_path):
     assert open_record(copy)["labyrinths"][3]["status"] == "satisfied"
 
 
-def test_resume_after_a_kill_before_the_last_labyrinth_started(transfer, tmp_path):
+def copy_without_row_4(transfer, tmp_path) -> tuple[Path, dict]:
+    """A copy of the fixture's transfer directory whose transfer.json has lost its last row (labyrinth 4)."""
     out, record, _ = transfer
     copy = tmp_path / "out"
     shutil.copytree(out, copy)
-    lib_before = snapshot(copy / "library")
     data = json.loads((copy / "transfer.json").read_text())
     del data["labyrinths"][3]
     (copy / "transfer.json").write_text(json.dumps(data))
+    return copy, record
+
+
+def test_resume_after_a_kill_before_the_last_labyrinth_started(transfer, tmp_path):
+    copy, record = copy_without_row_4(transfer, tmp_path)
+    lib_before = snapshot(copy / "library")
     shutil.rmtree(copy / record["labyrinths"][3]["run"])
     events: list[dict] = []
     again = run_transfer(load_sequence(SEQUENCE), copy, seed=0, on_event=events.append)
@@ -415,12 +421,7 @@ def test_resume_after_a_kill_right_after_the_last_run_directory_was_made(transfe
     """Killed between RunDir.create (config.yaml, policies/ and plots/) and the row: nothing was committed, so the
     rerun starts that labyrinth afresh.  Before, the plots/ directory made it refuse ("holds a run that
     transfer.json does not record") on every rerun."""
-    out, record, _ = transfer
-    copy = tmp_path / "out"
-    shutil.copytree(out, copy)
-    data = json.loads((copy / "transfer.json").read_text())
-    del data["labyrinths"][3]
-    (copy / "transfer.json").write_text(json.dumps(data))
+    copy, record = copy_without_row_4(transfer, tmp_path)
     run = copy / record["labyrinths"][3]["run"]
     config = (run / "config.yaml").read_text()
     shutil.rmtree(run)
@@ -446,12 +447,7 @@ def test_a_second_transfer_on_the_same_directory_is_refused(transfer, tmp_path):
 def test_a_run_directory_without_its_row_is_not_overwritten(transfer, tmp_path):
     """Row 4 gone but its finished run directory still there: that is not a state run_transfer leaves behind (the
     row is written before the run directory), so it refuses rather than deleting the run."""
-    out, record, _ = transfer
-    copy = tmp_path / "out"
-    shutil.copytree(out, copy)
-    data = json.loads((copy / "transfer.json").read_text())
-    del data["labyrinths"][3]
-    (copy / "transfer.json").write_text(json.dumps(data))
+    copy, record = copy_without_row_4(transfer, tmp_path)
     before = snapshot(copy / record["labyrinths"][3]["run"])
     with pytest.raises(TransferError, match="does not record"):
         run_transfer(load_sequence(SEQUENCE), copy, seed=0)
