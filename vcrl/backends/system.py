@@ -69,6 +69,14 @@ class SystemBackend(TabularBackend):
                 _slip(float(slip.get("probability", 0.0)), str(slip.get("convention", "paper"))), axis=1
             )
 
+    @property
+    def policy(self) -> dict:
+        """The certified policy, as summary.json names it; it runs in the real environment (see the module)."""
+        return super().policy | {
+            "executed": "its table over the model's states, read at the real environment's state and sampled in "
+            "float64: every estimate, certificate and composite check runs it in the environment itself"
+        }
+
     def _environment(self) -> Any:
         if self._env is None:
             self._env = make_env(self.system.env, self.system.source)
