@@ -382,6 +382,10 @@ def test_the_corridor_is_satisfied_where_the_old_rule_claimed_impossibility():
     sigma_b = p.sigma_star("B")
     old_cap = min(sigma_b[p.index[s]] for s in CORRIDOR_DECLARED["B"][0])
     assert old_cap < 0.9 <= best
+    # the figures docs/theorem1.md quotes, from this DP: A succeeds all but surely (20 steps for 2 moves), so the
+    # best is about sigma*_B facing east
+    assert best == pytest.approx(sigma_b[p.index[(3, 1, 0)]], abs=1e-6)
+    assert round(best, 3) == 0.956 and round(old_cap, 3) == 0.693
     assert layout.subsystem("B").entry == frozenset({(3, 1, 0)})  # where A leaves it
     _, state = run_optimal(LabyrinthBackend(layout, trainer="optimal"))
     assert state.status == "satisfied", state.reason
