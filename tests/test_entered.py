@@ -32,7 +32,7 @@ from vcrl.envs.tabular import move, slip_matrix
 from vcrl.hlm import build_hlm
 from vcrl.icrl import ICRL, ICRLConfig
 from vcrl.icrl.loop import planned
-from vcrl.spec import entered_sets, restrict_entries, spec_from_dict
+from vcrl.spec import decision_states, entered_sets, restrict_entries, spec_from_dict
 
 # ---------------------------------------------------------------- the oracle
 
@@ -137,7 +137,8 @@ FACINGS = [0, 1, 2, 3]
 def layouts(draw):
     """A small gridworld with lava, a start, a goal and up to three waypoint cells; subsystems between them
     (the start, a waypoint's whole cell or the goal), exiting a waypoint in a random subset of its facings, so
-    that entry sets of whole cells hold facings no predecessor exits in."""
+    that entry sets of whole cells hold facings no predecessor exits in; sometimes a subsystem entered where it
+    exits, and one that can never run but exits into a waypoint."""
     w, h = draw(st.integers(3, 4)), draw(st.integers(1, 3))
     cells = [(x, y) for x in range(1, w + 1) for y in range(1, h + 1)]
     order = draw(st.permutations(cells))
@@ -188,6 +189,21 @@ def layouts(draw):
             horizon = abs(a[0] - b[0]) + abs(a[1] - b[1]) + draw(st.integers(0, 4))  # tight: facings matter
             subs.append({"name": name, "entry": entry, "exit": exit_, "horizon": horizon})
             declared[name] = (entry_set, exit_set, horizon)
+
+    def facings(cell) -> tuple[list, set]:
+        ds = draw(st.lists(st.sampled_from(FACINGS), min_size=1, max_size=2, unique=True))
+        return [[*cell, d] for d in ds], {(*cell, d) for d in ds}
+
+    if draw(st.integers(0, 3)) == 0:  # a subsystem entered where it exits: it completes at once
+        i = draw(st.integers(0, len(ways) - 1))
+        exit_, exit_set = facings(ways[i])
+        subs.append({"name": f"c{len(subs)}", "entry": [[*ways[i]]], "exit": exit_, "horizon": 2})
+        declared[subs[-1]["name"]] = ({(*ways[i], d) for d in FACINGS}, exit_set, 2)
+    unused = [c for c in order[2 + n_way :] if c not in lava]
+    if unused and draw(st.booleans()):  # a subsystem that can never run (no predecessor exits in its entry)
+        exit_, exit_set = facings(ways[0])
+        subs.append({"name": f"c{len(subs)}", "entry": [[*unused[0]]], "exit": exit_, "horizon": 3})
+        declared[subs[-1]["name"]] = ({(*unused[0], d) for d in FACINGS}, exit_set, 3)
     from_start = any(s["entry"] == "start" or s["entry"] == [[*start]] for s in subs)
     if not from_start or not any(s["exit"] == "target" for s in subs):  # s_0 needs a subsystem, F_targ an exit
         horizon = draw(st.integers(2, 10))
@@ -232,6 +248,11 @@ def check_verdicts(loop, state, product: Product, spec, declared) -> None:
     if state.reason.startswith("infeasible: no"):  # "no policy can reach" or "no route": claims of impossibility
         assert best < 1 - delta, (state.reason, best)
     hlm = build_hlm(loop.spec)
+    if state.reason.startswith("not certifiable by Theorem 1"):  # with p_c = inf over the entry sets of sigma*_c
+        inf_star = {
+            c.name: min(product.sigma_star(c.name)[product.index[x]] for x in c.entry) for c in loop.spec.subsystems
+        }
+        assert _hlm_max_reach(hlm, inf_star) < 1 - delta, state.reason
     _, plan = planned(loop.spec, state)
 
     def choice(x):
@@ -287,6 +308,8 @@ def frozen_lakes(draw):
     order = draw(st.permutations([i for i, ch in enumerate(flat) if ch == "F"]))
     n_way = draw(st.integers(1, min(2, (len(order) - 1) // 2)))
     ways = [sorted(order[2 * k : 2 * k + draw(st.integers(1, 2))]) for k in range(n_way)]
+    if holes and draw(st.booleans()):  # a hole inside a waypoint: exits into it may hold a failure state
+        ways[0] = sorted({*ways[0], draw(st.sampled_from(holes))})
     start = [0, order[-1]] if draw(st.booleans()) else [0]  # a start region wider than the initial state
     regions = {
         "start": {"states": start},
@@ -305,6 +328,8 @@ def frozen_lakes(draw):
                 edges.append(("start" if i == "S" else f"w{i}", "goal", {goal}))
             else:
                 part = set(draw(st.lists(st.sampled_from(ways[j]), min_size=1, unique=True)))
+                if part <= set(holes):  # an exit of failure states only is refused at load: keep one that is not
+                    part.add(next(x for x in ways[j] if x not in holes))
                 regions[f"x{len(edges)}"] = {"states": sorted(part)}
                 edges.append(("start" if i == "S" else f"w{i}", f"x{len(edges)}", part))
     entered = {"start": {0}} | {f"w{k}": set() for k in range(n_way)}
@@ -434,16 +459,30 @@ def test_restricting_keeps_the_reachable_hlm_and_is_idempotent(data):
     spec = spec_from_dict(data.draw(small_spec_dicts(estimates=False)))
     restricted = restrict_entries(spec)
     assert restrict_entries(restricted) == restricted
-    for a, b in zip(spec.subsystems, restricted.subsystems, strict=True):
-        assert b.entry <= a.entry and b.exit == a.exit
     h0, h1 = build_hlm(spec), build_hlm(restricted)
-    # every decision state sits in a class with the same subsystems available, and each subsystem leads to the
-    # class with the same subsystems
-    decisions = {spec.task.initial_state} | {s for c in spec.subsystems for s in c.exit} - spec.task.target
-    for s in decisions:
-        assert h0.states[h0.class_of(s)].available == h1.states[h1.class_of(s)].available
+    # the decision states, found independently: the classes reachable from the initial one in the original HLM,
+    # and the exits of every subsystem available at one of them
+    live, stack = set(), [h0.initial]
+    while stack:
+        s = stack.pop()
+        if s in live or s in (h0.goal, h0.fail):
+            continue
+        live.add(s)
+        stack += [int(h0.succ[k]) for k in h0.actions[s]]
+    runs = {h0.names[k] for s in live for k in h0.actions[s]}
+    decisions = {spec.task.initial_state} | {x for c in spec.subsystems if c.name in runs for x in c.exit}
+    decisions -= spec.task.target - {spec.task.initial_state}
+    assert decision_states(spec) == decisions
+    for a, b in zip(spec.subsystems, restricted.subsystems, strict=True):
+        assert b.entry == (a.entry & decisions if a.name in runs else a.entry)
+        assert b.exit == a.exit if a.name in runs else b.exit <= a.exit
+    # every decision state sits in a class with the same subsystems available, and each subsystem that can run
+    # leads to the class with the same subsystems
+    for x in decisions:
+        assert h0.states[h0.class_of(x)].available == h1.states[h1.class_of(x)].available
     for k in range(h0.n_subsystems):
-        assert h0.states[h0.succ[k]].available == h1.states[h1.succ[k]].available
+        if h0.names[k] in runs:
+            assert h0.states[h0.succ[k]].available == h1.states[h1.succ[k]].available
 
 
 def test_a_subsystem_that_can_never_run_keeps_its_entry():
@@ -489,3 +528,97 @@ def test_a_budget_cap_near_one_is_never_called_impossible():
     reason = loop._infeasible_reason(dec, state)
     assert reason.startswith("not certifiable under the caps"), reason
     assert "B (budget cap" in reason
+
+
+# ---------------------------------------------------------------- what D leaves out, and what it keeps
+
+
+def test_an_initial_target_state_is_satisfied_at_once():
+    """s_0 on a target cell that is also in entry sets: nothing runs, nothing is cut (before this was handled,
+    the cut made s_0 lie in no entry set: "the initial state lies in no subsystem's entry set")."""
+    data = dict(CORRIDOR, target=[[1, 1], [5, 1]])
+    data["subsystems"] = [
+        {"name": "A", "entry": [[1, 1], [5, 1], [3, 1]], "exit": [[3, 1, 0]]},
+        {"name": "B", "entry": [[1, 1], [5, 1], [3, 1]], "exit": "target", "horizon": 4},
+    ]
+    layout = layout_from_dict(data)
+    assert {c.name: c.entry for c in layout.subsystems} == {c["name"]: c["entry"] for c in _declared(data)}
+    _, state = run_optimal(LabyrinthBackend(layout, trainer="optimal"))
+    assert state.status == "satisfied" and state.history[-1]["guaranteed_success"] == 1.0
+
+
+def _declared(data) -> list[dict]:
+    return [
+        {"name": s["name"], "entry": frozenset((x, y, d) for x, y in s["entry"] for d in FACINGS)}
+        for s in data["subsystems"]
+    ]
+
+
+def test_a_subsystem_that_can_never_run_adds_nothing_to_where_others_are_entered():
+    """C's entry is never reached, so its exit (B's cell facing west) is no state where B can be entered: B
+    keeps the facing A exits in, and the run is satisfied.  With every exit in D, B's entry held the west
+    facing too, and the verdict was "not certifiable by Theorem 1"."""
+    data = dict(CORRIDOR)
+    data["subsystems"] = [
+        {"name": "A", "entry": "start", "exit": [[3, 1, 0]]},
+        {"name": "C", "entry": [[2, 1]], "exit": [[3, 1, 2]]},
+        {"name": "B", "entry": [[3, 1]], "exit": "target", "horizon": 4},
+    ]
+    layout = layout_from_dict(data)
+    assert layout.subsystem("B").entry == frozenset({(3, 1, 0)})
+    assert layout.subsystem("C").entry == frozenset((2, 1, d) for d in FACINGS)  # can never run: kept
+    _, state = run_optimal(LabyrinthBackend(layout, trainer="optimal"))
+    assert state.status == "satisfied", state.reason
+
+
+def test_a_failure_state_in_an_exit_set_is_no_entry_state(tmp_path):
+    """Deterministic FrozenLake: A exits in {4, 5}, where 5 is a hole (failure wins), so B is entered at 4 only;
+    the best from 4 reaches the goal for sure.  With the hole among B's entry states, B's infimum was 0."""
+    from vcrl.backends.tabular import tabular_backend
+    from vcrl.envs.system import system_from_dict
+
+    data = {
+        "name": "hole-exit",
+        "env": {"id": "FrozenLake-v1", "kwargs": {"map_name": "4x4", "is_slippery": False}},
+        "model": "toy-text",
+        "delta": 0.1,
+        "initial": "start",
+        "target": "goal",
+        "failure": "holes",
+        "regions": {
+            "start": {"states": [0]},
+            "mid": {"states": [4, 5]},
+            "goal": {"states": [15]},
+            "holes": {"states": [5, 7, 11, 12]},
+        },
+        "subsystems": [
+            {"name": "A", "entry": "start", "exit": "mid", "horizon": 10},
+            {"name": "B", "entry": "mid", "exit": "goal", "horizon": 10},
+        ],
+    }
+    system = system_from_dict(data, "hole-exit.yaml")
+    assert system.spec.subsystem("B").entry == frozenset({4}) and system.spec.subsystem("A").exit == frozenset({4})
+    _, state = run_optimal(tabular_backend(system.mdp, system.spec, "optimal"))
+    assert state.status == "satisfied" and state.history[-1]["guaranteed_success"] == pytest.approx(1.0)
+
+
+def test_a_meta_policy_that_keeps_choosing_a_subsystem_entered_in_its_exit_set_ends():
+    """A subsystem whose entry holds its own exit completes at once, forever: the simulator ends the run after
+    max_decisions (a loop, no recursion: before it raised RecursionError), as a failure, and so does the exact
+    composite (value 0)."""
+    from vcrl.envs.tabular import tabular_model
+    from vcrl.hlm.planning import MetaPolicy
+    from vcrl.verify import composite_success, simulate_composite
+
+    data = dict(CORRIDOR)
+    data["subsystems"] = [
+        {"name": "A", "entry": [[1, 1], [3, 1]], "exit": [[3, 1, 0]]},
+        {"name": "B", "entry": [[1, 1], [3, 1]], "exit": "target", "horizon": 4},
+    ]
+    layout = layout_from_dict(data)
+    hlm, mdp = build_hlm(layout.spec()), tabular_model(layout)
+    meta = MetaPolicy.deterministic(hlm, {hlm.initial: "A"})
+    tables = {"A": np.full((mdp.n_states, 3), 1 / 3), "B": np.full((mdp.n_states, 3), 1 / 3)}
+    succ, _ = simulate_composite(mdp, hlm, meta, tables, 50, np.random.default_rng(0))
+    assert succ == 0
+    assert composite_success(mdp, hlm, meta, tables) == 0.0

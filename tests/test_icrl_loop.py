@@ -169,7 +169,7 @@ def test_infeasible_from_the_start_tight_horizons(tmp_path):
     ab, cd = storm["a"] * storm["b"], storm["c"] * storm["d"]
     assert (round(ab, 5), round(cd, 5)) == (0.53464, 0.48163)
     # only sigma* caps block: the verdict may claim impossibility within the horizons
-    assert reason.startswith("infeasible: no policy can reach 1 - delta within the horizons: ")
+    assert reason.startswith("infeasible: no policy can reach 1 - delta within the horizons on the tabular model: ")
     best = re.search(r": at most ([0-9.e+-]+) < ", reason)
     assert best and float(best.group(1)) == pytest.approx(max(ab, cd), abs=1e-9), reason
     # the blocking subsystems of each route are named

@@ -406,6 +406,29 @@ def test_system_files_refuse_overlaps_that_cannot_succeed(tmp_path, changes, mes
     assert not (tmp_path / "run").exists()
 
 
+def test_a_statistical_system_refuses_an_initial_state_in_the_failure_region(tmp_path):
+    """The initial region both the target and the failure region: failure wins, so the task can never succeed.
+    Before, the run ended `satisfied` ("every requirement is met") with a guarantee of 0 and 0 of 300 empirical
+    successes, and verify passed it."""
+    data = {
+        "name": "start-fails",
+        "env": {"id": "FrozenLake-v1", "kwargs": {"map_name": "4x4"}, "seed": 0},
+        "initial": "start",
+        "target": "start",
+        "failure": "bad",
+        "set_state": "unwrapped.s",
+        "regions": {
+            "start": {"box": {"low": [0], "high": [0]}, "reset": "env"},
+            "bad": {"box": {"low": [0], "high": [0]}},
+        },
+        "subsystems": [{"name": "stay", "entry": "start", "exit": "start"}],
+    }
+    path = write_yaml(tmp_path / "start-fails.yaml", data)
+    with pytest.raises(SystemFileError, match="the initial state lies in the failure region 'bad'") as err:
+        load_system(path)
+    assert "\n" not in str(err.value)
+
+
 # -- layouts: the tabular model, the JAX env and the MiniGrid env with lava in the exit set -----------------
 
 ONE_ROOM = REPO / "tests" / "data" / "one-room.yaml"  # a start row above a row of lava, the goal at its end

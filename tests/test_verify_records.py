@@ -244,6 +244,50 @@ def test_policy_replaced_by_another_valid_one(lake, tmp_path):
     refused(run, "a-0000050000.npz", "does not match its checksum")
 
 
+def _rewrite_policy_header(run: Path, name: str, edit) -> None:
+    """Rewrite a policy file's header with `edit(meta)`, and its checksum in state.json, as a run recorded by
+    another vcrl would have it (a valid file that the run's checkpoint vouches for)."""
+    state = load(run / "state.json")
+    path = run / "policies" / state["subsystems"][name]["policy_file"]
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(bytes(arrays["__meta__"]).decode())
+    edit(meta)
+    arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    path.write_bytes(buf.getvalue())
+    state["subsystems"][name]["policy_sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    dump(run / "state.json", state)
+
+
+def test_a_run_trained_for_other_entry_sets_is_refused(lake, tmp_path):
+    """A run whose policies were trained and certified over other entry sets (as a vcrl before entry sets were
+    cut to where subsystems are entered recorded them): verify and --resume refuse it in one line, naming the
+    file and both entry sets.  Before, verify compared its p_c with infima over the new sets (a false mismatch,
+    exit 1) and a resume went on with sigma* caps of the old sets."""
+    run = copy(lake, tmp_path)
+    _rewrite_policy_header(run, "b", lambda meta: meta["subsystem"].update(entry=[6, 10]))
+    for command in ("verify", "resume"):
+        refused(
+            run,
+            "b-0000050000.npz was trained for entry states 10, 6 of subsystem b",
+            "enters it at 10",
+            command=command,
+        )
+
+
+def test_a_checkpoint_with_other_sigma_star_caps_is_not_resumed(lake, tmp_path):
+    """sigma* caps over other entry sets (or another model) would plan and judge a resumed run on wrong bounds."""
+    run = copy(lake, tmp_path)
+    state = load(run / "state.json")
+    state["subsystems"]["b"]["optimal"] = 0.5
+    state["history"][-1]["subsystems"]["b"]["optimal"] = 0.5
+    dump(run / "state.json", state)
+    write_lines(run, [{"schema_version": 2, **r} for r in state["history"]])
+    refused(run, "subsystem b's sigma* cap is 0.5, this vcrl computes", command="resume")
+
+
 def test_state_json_deleted(lake, tmp_path):
     """Item 6: resume named train.csv, the file the old code happened to read first (here a PPO-like training log
     of two iterations, as the checkpoint's absence leaves it)."""
@@ -365,6 +409,79 @@ def test_a_consistently_edited_guarantee_does_not_verify(lake, tmp_path):
         recorded, recomputed = got[(record, "guaranteed_success")]
         assert recorded == 0.999 and recomputed == pytest.approx(truth, abs=1e-12)
     assert "summary.json: guaranteed_success is 0.999" in text and f"{truth!r}"[:8] in text
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("guarantee", "the composed system succeeds with probability at least 0.999"),
+        ("reason", "certified by hand"),
+        ("estimation_steps", 5),
+        ("policy.kind", "sampling"),
+        ("subsystems.b.lower_bound", 0.987654),
+    ],
+)
+def test_a_summary_value_edited_alone_does_not_verify(lake, tmp_path, field, value):
+    """Fields the summary copies from state.json (no other record holds them): verify writes the summary finish()
+    would write from the checkpoint and compares it leaf by leaf.  Before, each of these verified (exit 0) and the
+    report rendered the edited text or number."""
+    run = copy(lake, tmp_path)
+    summary = load(run / "summary.json")
+    *path, key = field.split(".")
+    node = summary
+    for k in path:
+        node = node[k]
+    node[key] = value
+    dump(run / "summary.json", summary)
+    v, _ = does_not_verify(run)
+    assert ("summary.json", field) in {(m["record"], m["field"]) for m in v["mismatches"]}, v["mismatches"]
+
+
+def _planned_edit(field: str, value):
+    def edit(record, subsystems):
+        if field == "optimal":  # sigma* of b, wherever it is recorded
+            for where in (subsystems, record.get("subsystems", {})):
+                where["b"]["optimal"] = value
+            if "optimality_ratio" in subsystems["b"]:
+                subsystems["b"]["optimality_ratio"] = subsystems["b"]["exact"] / value
+        elif field == "empirical_success.successes":
+            record["empirical_success"]["successes"] = value
+        else:
+            record[field] = value
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    "field, value, where",
+    [
+        ("predicted_success", 0.99, "iterations.jsonl line 2"),
+        ("planned_success", 0.99, "iterations.jsonl line 2"),
+        ("empirical_success.successes", 100, "iterations.jsonl line 2"),
+        ("optimal", 0.97, "state.json"),
+    ],
+)
+def test_a_consistently_edited_planned_value_does_not_verify(lake, tmp_path, field, value, where):
+    """Edited alike in state.json, iterations.jsonl and summary.json, so the records agree: the predicted and
+    planned success are recomputed from the exact infima and means, the last composite check by its own seed,
+    sigma* on the model.  Before, all four verified."""
+    run = copy(lake, tmp_path)
+    consistent_edit(run, _planned_edit(field, value))
+    v, _ = does_not_verify(run)
+    fields = {(m["record"], m["field"]) for m in v["mismatches"]}
+    name = "subsystems.b.optimal" if field == "optimal" else field
+    assert (where, name) in fields, v["mismatches"]
+
+
+def test_a_consistently_edited_status_does_not_verify(lake, tmp_path):
+    """A satisfied run recorded as budget_exhausted (state.json and summary.json): its budget is not spent."""
+    run = copy(lake, tmp_path)
+    for name in ("state.json", "summary.json"):
+        record = load(run / name)
+        record["status"] = "budget_exhausted"
+        dump(run / name, record)
+    v, _ = does_not_verify(run)
+    assert ("state.json", "reason") in {(m["record"], m["field"]) for m in v["mismatches"]}
 
 
 def test_a_consistently_edited_exact_infimum_does_not_verify(lake, tmp_path):

@@ -151,7 +151,7 @@ def cmd_plan(args) -> int:
 # ---------------------------------------------------------------- run
 
 
-def _print_summary(console, out: dict, rundir) -> None:
+def _print_summary(console, out: dict, rundir, report: bool = True) -> None:
     from rich.table import Table
 
     table = Table(
@@ -188,7 +188,8 @@ def _print_summary(console, out: dict, rundir) -> None:
         f"empirical success  {fmt(emp.get('mean'))}  [{fmt(emp.get('lower'))}, {fmt(emp.get('upper'))}] from {emp.get('rollouts', 0)} rollouts\n"
         f"wall time {out['wall_time_s']:.1f} s"
     )
-    console.print(f"artifacts: {rundir.path}/ (summary.json, iterations.jsonl, config.yaml, policies/, report.html)")
+    written = "summary.json, iterations.jsonl, config.yaml, policies/" + (", report.html" if report else "")
+    console.print(f"artifacts: {rundir.path}/ ({written})")
 
 
 def cmd_run(args) -> int:
@@ -230,7 +231,7 @@ def cmd_run(args) -> int:
     if args.json:
         print_json(summary)
     else:
-        _print_summary(_console(), summary, rundir)
+        _print_summary(_console(), summary, rundir, report=not args.no_report)
     return 0
 
 

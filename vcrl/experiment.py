@@ -7,6 +7,7 @@ layout itself) in the run directory, and rebuilds the same run from it.
 
 from __future__ import annotations
 
+import json
 import platform
 import time
 from dataclasses import asdict
@@ -489,12 +490,70 @@ def resumed(
     backend, icrl_cfg = rebuild(rundir)
     loop = ICRL(backend, icrl_cfg, rundir, on_event)
     state = loop_state(rundir)
-    rundir.trim_train_log(state.iteration if state is not None else 0, backend.spec.names)
     if state is not None:
-        loop.policies = rundir.load_policies(state, backend)
+        loop.policies = load_policies(rundir, state, backend)
+        caps = sigma_caps_differ(state, loop)
+        if caps:
+            raise RunDirError(
+                f"{rundir.path / 'state.json'}: {caps}: the run was recorded with other entry sets or another model "
+                "(an earlier vcrl); rerun it, or use the vcrl that wrote it"
+            )
+    rundir.trim_train_log(state.iteration if state is not None else 0, backend.spec.names)
     # last, once every check of the directory has passed: nothing after it can fail and leave workers running
     loop.executor = executor_for(backend, rundir.config(), executor, **executor_options)
     return loop, state, rundir
+
+
+def sigma_caps_differ(state: LoopState, loop: ICRL) -> str | None:
+    """Where the checkpoint's sigma* caps (`optimal`) are not what this vcrl computes for the run (None if they
+    agree): caps over other entry sets would plan, cap and judge the resumed run on the wrong bounds."""
+    fresh = loop.initial_state()
+    for name, rec in state.subsystems.items():
+        want, have = fresh.subsystems[name].optimal, rec.optimal
+        if (have is None) != (want is None) or (have is not None and want is not None and abs(have - want) > 1e-9):
+            return f"subsystem {name}'s sigma* cap is {rec.optimal}, this vcrl computes {want}"
+    return None
+
+
+def load_policies(rundir: RunDir, state: LoopState, backend) -> dict:
+    """The run's policies (`RunDir.load_policies`: each against its checksum and its steps), each also against the
+    entry states it was trained for (its file's header): a run recorded by a vcrl that read the layout's entry sets
+    otherwise (before entry sets were cut to where subsystems are entered, docs/theorem1.md) certified other p_c,
+    and is refused with one line rather than verified or resumed on other entry sets."""
+    policies = rundir.load_policies(state, backend)
+    for name in policies:
+        path = rundir.policy_dir / str(state.subsystems[name].policy_file)
+        trained = _trained_entry(path)
+        now = sorted(json.dumps(_plain(s)) for s in backend.spec.subsystem(name).entry)
+        if trained is not None and trained != now:
+            raise RunDirError(
+                f"{path} was trained for entry states {', '.join(trained)} of subsystem {name}, but this vcrl enters "
+                f"it at {', '.join(now)}: the run was recorded with other entry sets (an earlier vcrl, which did not "
+                "cut them to where subsystems are entered); rerun it, or use the vcrl that wrote it"
+            )
+    return policies
+
+
+def _plain(state: Any) -> Any:
+    return [_plain(v) for v in state] if isinstance(state, tuple | list) else state
+
+
+def _trained_entry(path: Path) -> list[str] | None:
+    """The entry states a policy file records (its header's subsystem), as sorted JSON; None where it keeps no list
+    (a point of the continuous labyrinth)."""
+    if path.suffix == ".npz":
+        from vcrl.learn.io import read_metadata
+
+        header = read_metadata(path).get("subsystem") or {}
+    else:  # an SB3 sidecar
+        try:
+            header = (json.loads(path.read_text()).get("extra") or {}).get("spec") or {}
+        except (OSError, ValueError, AttributeError):
+            return None
+    entry = header.get("entry") if isinstance(header, dict) else None
+    if not isinstance(entry, list):
+        return None
+    return sorted(json.dumps(_plain(s)) for s in entry)
 
 
 def loop_state(rundir: RunDir) -> LoopState | None:
@@ -512,7 +571,8 @@ def loop_state(rundir: RunDir) -> LoopState | None:
 TRAJECTORIES = 24
 
 
-def finish(loop: ICRL, state: LoopState, rundir: RunDir) -> dict:
+def summarise(loop: ICRL, state: LoopState) -> dict:
+    """summary.json's record of a finished loop (what `finish` writes, and what `vcrl verify` recomputes)."""
     exact = Capability.EXACT in loop.backend.capabilities
     policy = loop.backend.policy  # the certified policy: its trainer and kind
     out = stamp(summary(state, loop.config, loop.spec, loop.delta, exact, policy=policy))
@@ -523,6 +583,11 @@ def finish(loop: ICRL, state: LoopState, rundir: RunDir) -> dict:
         out["fidelity"] = dict(fidelity)
         if exact:
             out["guarantee"] += "; the model was " + describe(fidelity)
+    return out
+
+
+def finish(loop: ICRL, state: LoopState, rundir: RunDir) -> dict:
+    out = summarise(loop, state)
     from vcrl.backends.ball import BallBackend
 
     if isinstance(loop.backend, BallBackend):  # the report draws the final composite's trajectories on the map
@@ -600,7 +665,7 @@ def _verify(rundir: RunDir, rollouts: int | None, seed: int | None) -> dict:
     _, history, summary = rundir.records()  # each record checked, and all against each other
     state = loop_state(rundir)
     assert state is not None  # records() refuses a run without a checkpoint
-    policies = rundir.load_policies(state, backend)  # each against its checksum in state.json
+    policies = load_policies(rundir, state, backend)  # each against its checksum in state.json
     spec, exact_be = backend.spec, exact_backend(backend)
     statistical = cfg.estimator == "rollouts"
     threshold = Reach.from_delta(cfg.delta if cfg.delta is not None else spec.task.delta).threshold
@@ -736,15 +801,16 @@ def _verify(rundir: RunDir, rollouts: int | None, seed: int | None) -> dict:
                 )
         redone = state
         tolerance = COUNT_TOLERANCE
-    else:  # no attempt passed: no guarantee; the route is the last one planned
-        guaranteed, route, redone, tolerance = 0.0, list(last["route"]), state, COUNT_TOLERANCE
+    else:  # no attempt passed: no guarantee (but an initial target state's 1); the route is the last one planned
+        guaranteed = 1.0 if hlm.initial == hlm.goal else 0.0
+        route, redone, tolerance = list(last["route"]), state, COUNT_TOLERANCE
     recorded_route = list(last.get("guaranteed_route") or last["route"])
     check(last_line, "guaranteed_success", last["guaranteed_success"], guaranteed, tolerance)
     check(last_line, "guaranteed_route" if statistical else "route", recorded_route, route, None)
     if summary is not None:
         check("summary.json", "guaranteed_success", summary["guaranteed_success"], guaranteed, tolerance)
         check("summary.json", "path", summary["path"], route, None)
-        if summary["status"] == "satisfied" and route and guaranteed < threshold - tolerance:
+        if summary["status"] == "satisfied" and guaranteed < threshold - tolerance:
             mismatches.append(
                 {
                     "record": "summary.json",
@@ -798,6 +864,7 @@ def _verify(rundir: RunDir, rollouts: int | None, seed: int | None) -> dict:
                 "tolerance": None,
             }
         )
+    mismatches += _recomputed_records(backend, cfg, state, summary, policies, infima, last_line, statistical)
     deps = config.get("dependencies")
     return {
         "run": str(out),
@@ -829,6 +896,102 @@ def _verify(rundir: RunDir, rollouts: int | None, seed: int | None) -> dict:
         "theorem1_holds": theorem1,
         "subsystems": subs,
     }
+
+
+def _leaves(record: Any, key: str = "") -> dict[str, Any]:
+    if isinstance(record, dict) and record:
+        return {
+            k: v for name, value in record.items() for k, v in _leaves(value, f"{key}.{name}" if key else name).items()
+        }
+    return {key: record}
+
+
+def _recomputed_records(backend, cfg, state, summary, policies, infima, last_line: str, statistical: bool) -> list:
+    """What `vcrl verify` recomputes beyond the guarantee, as mismatches: the sigma* caps on this model and these
+    entry sets; in exact mode every planning value (the exact infimum), point estimate (`rollout_checks: changes`:
+    the exact mean), the planned and predicted success and, by the run's own seed, the last composite check; the
+    verdict (status and reason) from the final checkpoint; and summary.json as a whole, from state.json (the
+    summary `finish` would write now)."""
+    from vcrl.hlm import max_reach
+    from vcrl.icrl import derive_seed, planned, planning_spec
+    from vcrl.icrl.loop import certified_reason
+    from vcrl.verify.estimate import clopper_pearson_lower, clopper_pearson_upper
+
+    out: list[dict] = []
+    last = state.history[-1]
+
+    def check(record: str, field: str, recorded, recomputed, tol: float | None) -> None:
+        number = isinstance(recomputed, float | int) and isinstance(recorded, float | int)
+        differs = (
+            abs(recorded - recomputed) > (tol or 0.0)
+            if number and not isinstance(recorded, bool)
+            else recorded != recomputed
+        )
+        if differs:
+            out.append(
+                {"record": record, "field": field, "recorded": recorded, "recomputed": recomputed, "tolerance": tol}
+            )
+
+    loop = ICRL(backend, cfg)  # no recorder: nothing is written
+    loop.policies = dict(policies)
+    fresh = loop.initial_state()
+    for name, rec in state.subsystems.items():
+        check("state.json", f"subsystems.{name}.optimal", rec.optimal, fresh.subsystems[name].optimal, 1e-9)
+    emp = last["empirical_success"]
+    if emp is not None and "successes" in emp:  # the interval the record gives is the one its counts give
+        k, n = emp["successes"], emp["rollouts"]
+        check(last_line, "empirical_success.mean", emp["mean"], k / n, COUNT_TOLERANCE)
+        check(last_line, "empirical_success.lower", emp["lower"], float(clopper_pearson_lower(k, n, 0.975)), 1e-9)
+        check(last_line, "empirical_success.upper", emp["upper"], float(clopper_pearson_upper(k, n, 0.975)), 1e-9)
+    if not statistical:  # the planning values are exact, so everything planned from them can be recomputed
+        for name, rec in state.subsystems.items():
+            if name in infima:
+                check("state.json", f"subsystems.{name}.lower_bound", rec.lower_bound, infima[name], TABLE_TOLERANCE)
+                if cfg.rollout_checks == "changes" and rec.exact_mean is not None:
+                    check("state.json", f"subsystems.{name}.estimate", rec.estimate, rec.exact_mean, TABLE_TOLERANCE)
+        hlm, plan = planned(backend.spec, state)
+        check(last_line, "planned_success", last["planned_success"], plan.value, TABLE_TOLERANCE)
+        point = hlm.params({n: state.subsystems[n].estimate for n in hlm.names})
+        check(last_line, "predicted_success", last["predicted_success"], max_reach(hlm, point).value, TABLE_TOLERANCE)
+        check_rec = last.get("contradiction_check") or {}
+        if emp is not None and "successes" in emp and not check_rec.get("fresh"):  # drawn by _evaluate, this seed
+            comp = backend.composite_rollouts(
+                hlm, plan.policy, loop.policies, emp["rollouts"], derive_seed(cfg.seed, max(1, last["iteration"]), 0, 2)
+            )
+            # the same draws; a network's table rounded otherwise on another CPU model may move a rare draw
+            check(last_line, "empirical_success.successes", emp["successes"], comp.successes, 2)
+    # the verdict
+    status, reason = state.status, state.reason
+    if status == "infeasible":
+        dec, _ = loop._decompose(planning_spec(backend.spec, state), state)
+        if dec.feasible:
+            check("state.json", "status", status, "not infeasible: the decomposition has a solution", None)
+        else:
+            check("state.json", "reason", reason, loop._infeasible_reason(dec, state), None)
+    elif status == "budget_exhausted":
+        reasons = {
+            f"the global budget of {cfg.total_budget} training steps is spent": state.total_steps >= cfg.total_budget,
+            f"{cfg.max_certifications} certification attempts made, none passed": state.attempts
+            >= cfg.max_certifications,
+        }
+        check("state.json", "reason", reason, reason if reasons.get(reason) else "a spent budget", None)
+    elif status == "satisfied":
+        passed = any(a["passed"] for a in last.get("certifications", []))
+        allowed = (
+            {certified_reason(state, cfg.confidence)}
+            if statistical and passed
+            else {"every requirement is met", "the guaranteed success reaches 1 - delta"}
+        )
+        check("state.json", "reason", reason, reason if reason in allowed else " or ".join(sorted(allowed)), None)
+    elif status == "contradicted":
+        check("state.json", "reason", reason[:46], "the empirical check contradicts the guarantee", None)
+    if summary is not None:  # the summary finish() would write from this checkpoint, leaf by leaf
+        want, have = _leaves(summarise(loop, state)), _leaves(summary)
+        for key in sorted(want.keys() | have.keys()):
+            if key == "schema_version":
+                continue
+            check("summary.json", key, have.get(key), want.get(key), TABLE_TOLERANCE)
+    return out
 
 
 def certified_model(out: Path) -> tuple[Any, dict[str, float], str]:

@@ -94,7 +94,9 @@ def load_run(path: str | Path) -> Run:
     if exact is None:  # every built-in backend is tabular; others get their own policy wrapper
         raise RunDirError(f"{rundir.path}: load_run needs a tabular backend, this run's has no tabular model")
     state = loop_state(rundir)
-    trained = rundir.load_policies(state, backend) if state is not None else {}
+    from vcrl.experiment import load_policies
+
+    trained = load_policies(rundir, state, backend) if state is not None else {}
     kind = backend.policy["kind"]  # the trainer's own word on what it certifies
     states = tuple(exact.mdp.states)
     policies = {

@@ -264,44 +264,72 @@ def validate(spec: Spec) -> Spec:
     return spec
 
 
-def decision_states(spec: Spec) -> frozenset:
+def decision_states(spec: Spec, failure: Iterable[State] = ()) -> frozenset:
     """D: every state at which the composed system can start a subsystem (docs/theorem1.md).
 
-    vcrl runs a subsystem until it first reaches its own exit set, fails, or
-    uses up T_c (Section 3.3), and the task is done at a target state; so a
-    subsystem is only ever entered at the initial state or at an exit state
-    of some subsystem: D = ({s_0} ∪ F_c1 ∪ ... ∪ F_cm) minus F_targ.
+    vcrl runs a subsystem until it first reaches its own exit set, fails (a
+    failure state, which wins over every exit), or uses up T_c (Section
+    3.3), and the task is done at a target state.  So a subsystem is only
+    ever started at the initial state, or where a subsystem that itself can
+    be started completed: D is the least set holding s_0 and, for every c
+    with I_c ∩ D non-empty, F_c minus target and `failure` states.
     """
-    out = {spec.task.initial_state}
-    for c in spec.subsystems:
-        out |= c.exit
-    return frozenset(out - spec.task.target)
+    failure, target = frozenset(failure), spec.task.target
+    out, runs = {spec.task.initial_state}, set()
+    grew = True
+    while grew:
+        grew = False
+        for c in spec.subsystems:
+            if c.name not in runs and c.entry & out:
+                runs.add(c.name)
+                out |= c.exit - target - failure
+                grew = True
+    return frozenset(out)
 
 
-def entered_sets(spec: Spec) -> dict[str, frozenset]:
-    """I_c ∩ D per subsystem: where c can be entered (the initial state if c may start there, and the exits of
-    every subsystem that can precede c: F_c' lies in I_c exactly when c is available at succ(c')).  Empty for
-    a subsystem that can never run."""
-    d = decision_states(spec)
+def entered_sets(spec: Spec, failure: Iterable[State] = ()) -> dict[str, frozenset]:
+    """I_c ∩ D per subsystem: where c can be entered (the initial state if c may start there, and where a
+    subsystem that can precede it completes).  Empty for a subsystem that can never run."""
+    d = decision_states(spec, failure)
     return {c.name: c.entry & d for c in spec.subsystems}
 
 
-def restrict_entries(spec: Spec) -> Spec:
+def restrict_entries(spec: Spec, failure: Iterable[State] = ()) -> Spec:
     """The validated spec with every entry set cut down to `entered_sets`, the states it can be entered in.
 
     Theorem 1 holds with p_c lower-bounding sigma_c on I_c ∩ D alone (docs/theorem1.md, Corollary 1), so this
     is the entry set that certification, sigma* and training need: a cell written as an entry keeps the
-    facings in which a predecessor exits there.  A subsystem that can never run keeps its entry set (its HLM
-    class is unreachable).  Every exit set stays inside or outside every entry set, so the result is
-    composable; its HLM is the original on every class holding a state of D; restricting twice changes
-    nothing.  Returns `spec` itself when nothing changes.
+    facings in which a predecessor exits there.  `failure` states (lava, holes) are never exits or targets
+    (failure wins), so they leave every exit set and the target too, where other states remain.  A subsystem
+    that can never run keeps its entry set (its HLM class is unreachable), and its exit set is cut to D where
+    it meets D, so that every exit set stays inside or outside every entry set: the result is composable, its
+    HLM is the original on every class holding a state of D, and restricting twice changes nothing.  Returns
+    `spec` itself when nothing changes, and when s_0 is a target state (nothing ever runs).
     """
     validate(spec)
-    entered = entered_sets(spec)
-    if all(entered[c.name] in (c.entry, frozenset()) for c in spec.subsystems):
+    if spec.task.initial_state in spec.task.target:  # the task is done before anything runs: nothing to cut
         return spec
-    subs = tuple(replace(c, entry=entered[c.name]) if entered[c.name] else c for c in spec.subsystems)
-    return validate(replace(spec, subsystems=subs))
+    failure = frozenset(failure)
+
+    def cut(states: frozenset, away: frozenset) -> frozenset:
+        return states - away if states - away else states
+
+    target = cut(spec.task.target, failure)
+    subs = [replace(c, exit=target if c.exit == spec.task.target else cut(c.exit, failure)) for c in spec.subsystems]
+    cleaned = replace(spec, task=replace(spec.task, target=target), subsystems=tuple(subs))
+    d = decision_states(cleaned)
+    out = []
+    for c in cleaned.subsystems:
+        if c.entry & d:
+            out.append(replace(c, entry=c.entry & d))
+        elif c.exit != target and c.exit & d:  # can never run: keep its entry, its exit only where it meets D
+            out.append(replace(c, exit=c.exit & d))
+        else:
+            out.append(c)
+    restricted = replace(cleaned, subsystems=tuple(out))
+    if restricted.task == spec.task and restricted.subsystems == spec.subsystems:
+        return spec
+    return validate(restricted)
 
 
 def spec_from_dict(data: Any, delta: float | None = None) -> Spec:

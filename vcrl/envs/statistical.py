@@ -215,9 +215,13 @@ def probe(task: RegionTask, make: Any, seed: int, source: str) -> None:
                         f"subsystem '{c.name}': a step from entry region '{r}' raised {type(exc).__name__}: {exc}",
                     ) from None
         try:
-            env.reset(seed=seed, options={"vcrl_initial": True})
+            _, info = env.reset(seed=seed, options={"vcrl_initial": True})
         except rg.RegionError as exc:
             raise _err(source, str(exc)) from None
+        if info.get("vcrl_outcome") == "failure":  # failure wins, even at a target state: nothing can succeed
+            raise _err(
+                source, f"the initial state lies in the failure region {task.failure!r}: the task can never succeed"
+            )
     finally:
         env.close()
 
@@ -274,11 +278,17 @@ def statistical_system(data: Mapping, source: str, name: str, env_spec: Mapping,
         {"name": name, "system": source},
     )
     try:
-        spec = restrict_entries(spec)  # entry regions: only those a subsystem can be entered in (docs/theorem1.md)
+        # entry regions: only those a subsystem can be entered in (docs/theorem1.md); the failure region wins
+        spec = restrict_entries(spec, failure=[data["failure"]] if data.get("failure") else ())
     except SpecError as exc:
         raise _err(source, str(exc)) from None
-    entered = {c.name: c.entry for c in spec.subsystems}
-    subs = {n: replace(c, entry=tuple(r for r in c.entry if r in entered[n])) for n, c in subs.items()}
+    kept = {c.name: c for c in spec.subsystems}  # the region task follows the restricted spec
+    subs = {
+        n: replace(
+            c, entry=tuple(r for r in c.entry if r in kept[n].entry), exit=tuple(r for r in c.exit if r in kept[n].exit)
+        )
+        for n, c in subs.items()
+    }
     task = replace(task, subsystems=subs)
     check_geometry(task, source)
     wrappers = _wrappers(data.get("observation"), source)

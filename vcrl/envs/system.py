@@ -372,7 +372,9 @@ def system_from_dict(
         Task(initial, regions[data["target"]], float(task_delta)), tuple(subs), {"name": name, "system": source}
     )
     try:
-        spec = restrict_entries(spec)  # entry sets: only where a subsystem can be entered (docs/theorem1.md)
+        # entry sets: only where a subsystem can be entered (docs/theorem1.md); failure states are never entered,
+        # never exits and never targets (failure wins)
+        spec = restrict_entries(spec, failure=[s for s, bad in zip(mdp.states, mdp.absorbing, strict=True) if bad])
     except SpecError as exc:
         raise SystemFileError(f"{source}: {exc}") from None
     _check_failure(mdp, spec, source)

@@ -164,6 +164,24 @@ def certificate_value(spec: Spec, attempt: Mapping[str, Any]) -> float:
     return hlm_certificate_value(spec, attempt)
 
 
+def certified_reason(state: LoopState, confidence: float) -> str:
+    """The reason a run gives when its last certification attempt (the last record's last one) passed."""
+    last = state.history[-1]["certifications"][-1]
+    lib = [n for n, d in last["subsystems"].items() if "inherited" in d]
+    how = (
+        "on fresh rollouts"
+        if not lib
+        else f"from library certificates of {', '.join(lib)}"
+        + (" and fresh rollouts" if len(lib) < len(last["subsystems"]) else "")
+    )
+    if "end_to_end" in last and lib:  # sampled entry sets: the end-to-end rollouts grant it
+        how = f"on fresh end-to-end rollouts (the HLM bound beside it uses library certificates of {', '.join(lib)})"
+    return (
+        f"certified {how} at attempt {state.attempts}: the guaranteed success reaches 1 - delta with confidence "
+        f"{confidence:g}"
+    )
+
+
 def choose_batch(
     first: str, gaps: Mapping[str, float], pending: Sequence[str], k: int, names: Sequence[str]
 ) -> list[str]:
@@ -423,7 +441,7 @@ class ICRL:
             ]
             what = "; ".join(shown) if shown else "no route has a subsystem that can succeed"
             return (
-                "infeasible: no policy can reach 1 - delta within the horizons: at most "
+                "infeasible: no policy can reach 1 - delta within the horizons on the tabular model: at most "
                 f"{ceiling_value:.10g} < {required:.10g} even with every subsystem at its best from its best entry "
                 f"state: {what}"
             )
@@ -461,8 +479,8 @@ class ICRL:
                 ""
                 if ceiling_value is None
                 else (
-                    f"; from the states each subsystem can best be entered in, policies could reach {ceiling_value:.10g}, "
-                    "so the composed system may still succeed"
+                    f"; with every subsystem at its best from its best entry state the HLM allows {ceiling_value:.10g}, "
+                    "so no impossibility is proved"
                 )
             )
             return f"not certifiable by Theorem 1 with these entry sets: {body}{best}"
@@ -514,21 +532,7 @@ class ICRL:
                 passed = self._certify(state, tuple(dec.path))
                 state.elapsed_s = time.perf_counter() - t_start
                 if passed:
-                    last = state.history[-1]["certifications"][-1]
-                    lib = [n for n, d in last["subsystems"].items() if "inherited" in d]
-                    how = (
-                        "on fresh rollouts"
-                        if not lib
-                        else f"from library certificates of {', '.join(lib)}"
-                        + (" and fresh rollouts" if len(lib) < len(last["subsystems"]) else "")
-                    )
-                    if "end_to_end" in last and lib:  # sampled entry sets: the end-to-end rollouts grant it
-                        how = f"on fresh end-to-end rollouts (the HLM bound beside it uses library certificates of {', '.join(lib)})"
-                    self._satisfied(
-                        state,
-                        f"certified {how} at attempt {state.attempts}: the guaranteed success reaches "
-                        f"1 - delta with confidence {cfg.confidence:g}",
-                    )
+                    self._satisfied(state, certified_reason(state, cfg.confidence))
                     break
                 if self.recorder is not None:  # the spent alpha is committed before anything else happens
                     self.recorder.checkpoint(state, {}, be)
@@ -727,7 +731,8 @@ class ICRL:
             # exact estimator: the HLM value of exact infima is Theorem 1's bound; rollouts: only a passing
             # certification attempt grants a guarantee (then set to its value), the planning value is not one
             "planned_success": plan.value,
-            "guaranteed_success": 0.0 if self.statistical else plan.value,
+            # (an initial target state needs no certificate: its value 1 is exact in either mode)
+            "guaranteed_success": plan.value if not self.statistical or hlm.initial == hlm.goal else 0.0,
             "empirical_success": empirical,
             "exact_success": exact,
             "certifications": [],

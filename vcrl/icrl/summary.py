@@ -21,6 +21,8 @@ def guarantee_statement(state: LoopState, config: ICRLConfig) -> str:
 
 def _statement(state: LoopState, config: ICRLConfig) -> str:
     g = state.history[-1]["guaranteed_success"] if state.history else 0.0
+    if state.history and not state.history[-1]["route"] and g >= 1.0:  # nothing runs: no model, no statistics
+        return "the composed system succeeds with probability 1: the initial state is a target state"
     if config.estimator == "exact":
         return (
             f"the composed system succeeds with probability at least {g:.6g}, exact for the tabular model "

@@ -116,21 +116,24 @@ def simulate_composite(
     steps = 0
 
     def decide(idx: np.ndarray) -> None:
-        c = cls[state[idx]]
-        goal = c == hlm.goal
-        status[idx[goal]] = 1
-        idx, c = idx[~goal], c[~goal]
-        u = rng.random(len(idx))
-        k = (u[:, None] >= meta_cdf[c]).sum(axis=1)
-        none = (k >= m) | (meta_cdf[c, -1] <= u) | (decisions[idx] >= max_decisions)
-        status[idx[none]] = 2
-        idx, k = idx[~none], k[~none]
-        active[idx], left[idx] = k, horizon[k]
-        decisions[idx] += 1
-        # a subsystem started inside its own exit set has succeeded at once
-        done = exit_mask[k, state[idx]]
-        if done.any():
-            finish(idx[done])
+        """Decisions at the runs' states; a subsystem started inside its own exit set has succeeded at once, so
+        those runs decide again at once (a loop, bounded by max_decisions, not a recursion)."""
+        while len(idx):
+            c = cls[state[idx]]
+            goal = c == hlm.goal
+            status[idx[goal]] = 1
+            idx, c = idx[~goal], c[~goal]
+            u = rng.random(len(idx))
+            k = (u[:, None] >= meta_cdf[c]).sum(axis=1)
+            none = (k >= m) | (meta_cdf[c, -1] <= u) | (decisions[idx] >= max_decisions)
+            status[idx[none]] = 2
+            idx, k = idx[~none], k[~none]
+            active[idx], left[idx] = k, horizon[k]
+            decisions[idx] += 1
+            idx = idx[exit_mask[k, state[idx]]]  # done at once: completed where they started
+            tgt = to_target[active[idx]]
+            status[idx[tgt]] = 1
+            idx = idx[~tgt]
 
     def finish(idx: np.ndarray) -> None:
         tgt = to_target[active[idx]]
