@@ -245,7 +245,7 @@ def check_verdicts(loop, state, product: Product, spec, declared) -> None:
     (Proposition 2)."""
     s0, delta = product.index[spec.task.initial_state], spec.task.delta
     best = float(product.values()[s0])
-    if state.reason.startswith("infeasible: no"):  # "no policy can reach" or "no route": claims of impossibility
+    if "no policy can reach" in state.reason or "no route" in state.reason:  # claims of impossibility
         assert best < 1 - delta, (state.reason, best)
     hlm = build_hlm(loop.spec)
     if state.reason.startswith("not certifiable by Theorem 1"):  # with p_c = inf over the entry sets of sigma*_c
