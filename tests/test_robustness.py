@@ -11,7 +11,9 @@ the file parseable), with seeds fixed per file; then `report`, `verify` or
 this process through `vcrl.cli.main`, cycling through the commands that read
 the file.  Every case must:
 
-- exit 0 or 2, with no exception escaping and no "Traceback" on stderr;
+- exit 0 or 2 (`verify` also 1: the records read and agree, but a value
+  differs from its recomputation; it says "the run does not verify" and
+  changes nothing), with no exception escaping and no "Traceback" on stderr;
 - on exit 2: print nothing on stdout and exactly one line on stderr,
   `vcrl: error: ...`, that names the corrupted file (its file name); and
   change nothing on disk (every file's sha256 before and after, and no file
@@ -357,7 +359,7 @@ def check_case(case: Case, base: Path, work: Path) -> tuple[int | None, list[str
     after = hashes(run)
     lines = err.splitlines()
     name = Path(case.file).name
-    if rc not in (0, 2):
+    if rc not in ((0, 1, 2) if case.command == "verify" else (0, 2)):
         problems.append(f"exit {rc}")
     if "Traceback" in err:
         problems.append("a traceback on stderr")
@@ -372,6 +374,12 @@ def check_case(case: Case, base: Path, work: Path) -> tuple[int | None, list[str
             problems.append(f"files changed on exit 2: {sorted(set(after.items()) ^ set(before.items()))[:4]}")
         if case.bystander or (case.command == "resume" and case.file in DERIVED):
             problems.append(f"a file that {case.command} does not read stopped it: {lines[:1]}")
+        return rc, problems
+    if rc == 1:  # verify: the records are readable and agree, but a value differs from its recomputation
+        if "the run does not verify" not in out:
+            problems.append(f"exit 1 without saying the run does not verify: {out[-200:]!r}")
+        if after != before:
+            problems.append("files changed on exit 1")
         return rc, problems
     if rc != 0:
         return rc, problems

@@ -647,3 +647,18 @@ def test_a_certificate_forged_at_a_lower_confidence_does_not_verify(open_lake, t
     (m,) = [m for m in v["mismatches"] if m["field"] == "subsystems.a.confidence"]
     assert m["recorded"] == 0.5 and m["recomputed"] == pytest.approx(1 - share, abs=1e-12)
     assert m["record"] == f"iterations.jsonl line {len(state['history'])}, certification attempt 1"
+
+
+@pytest.mark.parametrize("digest", ["12e4567890123456", "1234567890123456", "0e00000000000000", "9E99999999999999"])
+def test_seal_digests_that_look_like_numbers_read_back_as_written(digest):
+    """A sha256 prefix of digits and one e reads as an exponent float in YAML 1.2 (vcrl.yamlio), where PyYAML's
+    safe_dump (YAML 1.1) leaves it unquoted: a sealed config.yaml was refused about one run in ten ("seal.created
+    must be 16 hexadecimal digits, got inf").  vcrl's dumper quotes it."""
+    from vcrl import yamlio
+    from vcrl.rundir import config_text
+
+    if "e" in digest.lower():  # the bug the dumper fixes: PyYAML's own dump reads back as a number
+        assert not isinstance(yamlio.load(yaml.safe_dump({"k": digest}))["k"], str)
+    assert yamlio.load(yamlio.dump({"k": digest})) == {"k": digest}
+    text = config_text({"vcrl_version": "0", "a": {"b": digest}})
+    assert yamlio.load(text)["a"]["b"] == digest

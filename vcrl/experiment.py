@@ -984,7 +984,8 @@ def _recomputed_records(backend, cfg, state, summary, policies, infima, last_lin
         )
         check("state.json", "reason", reason, reason if reason in allowed else " or ".join(sorted(allowed)), None)
     elif status == "contradicted":
-        check("state.json", "reason", reason[:46], "the empirical check contradicts the guarantee", None)
+        lead = "the empirical check contradicts the guarantee"
+        check("state.json", "reason", reason, reason if reason.startswith(lead) else f"{lead}: ...", None)
     if summary is not None:  # the summary finish() would write from this checkpoint, leaf by leaf
         want, have = _leaves(summarise(loop, state)), _leaves(summary)
         for key in sorted(want.keys() | have.keys()):

@@ -580,8 +580,8 @@ def seal(config: Mapping[str, Any]) -> dict[str, str]:
 def config_text(config: Mapping[str, Any]) -> str:
     """config.yaml's text: the versioned configuration, then its seal, computed on the configuration as every reader
     will load it back (YAML turns tuples into lists, and so on)."""
-    text = yaml.safe_dump(stamp({k: v for k, v in config.items() if k != "seal"}), sort_keys=False)
-    return text + yaml.safe_dump({"seal": seal(yamlio.load(text))}, sort_keys=False)
+    text = yamlio.dump(stamp({k: v for k, v in config.items() if k != "seal"}), sort_keys=False)
+    return text + yamlio.dump({"seal": seal(yamlio.load(text))}, sort_keys=False)
 
 
 def _unsealed(config: Mapping[str, Any]) -> list[str]:

@@ -16,11 +16,14 @@ class Loader(yaml.SafeLoader):
     """yaml.SafeLoader that also resolves exponent floats without a dot (1e-3, 2E+5) to float."""
 
 
-Loader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
-    list("-+0123456789"),
-)
+class Dumper(yaml.SafeDumper):
+    """yaml.SafeDumper that quotes what `Loader` would read as an exponent float: a string such as a hexadecimal
+    digest "12e4567890123456" comes back as that string, not as the float 1.2e4567890123456 (inf)."""
+
+
+_EXPONENT_FLOAT = re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$")
+for _cls in (Loader, Dumper):
+    _cls.add_implicit_resolver("tag:yaml.org,2002:float", _EXPONENT_FLOAT, list("-+0123456789"))
 
 
 def describe(exc: yaml.YAMLError) -> str:
@@ -35,3 +38,9 @@ def describe(exc: yaml.YAMLError) -> str:
 def load(text: str):
     """Parse YAML text safely (as yaml.safe_load), with YAML 1.2's exponent floats."""
     return yaml.load(text, Loader=Loader)
+
+
+def dump(data, **options) -> str:
+    """YAML text that `load` reads back as `data` (as yaml.safe_dump, quoting strings that look like exponent
+    floats)."""
+    return yaml.dump(data, Dumper=Dumper, **options)

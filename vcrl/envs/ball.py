@@ -398,7 +398,7 @@ def ball_text(lab: BallLabyrinth) -> str:
     data = dict(yamlio.load(lab.text)) if lab.text else {}
     data["name"] = lab.name
     data["layout"] = layout_to_dict(lab.layout)
-    return f"# built by vcrl from the ball file {lab.source}\n" + yaml.safe_dump(data, sort_keys=False)
+    return f"# built by vcrl from the ball file {lab.source}\n" + yamlio.dump(data, sort_keys=False)
 
 
 def is_ball_text(text: str) -> bool:

@@ -587,8 +587,8 @@ def layout_text(layout: Layout, note: str = "") -> str:
     labyrinth, so that the run rebuilds without the room files."""
     data = layout_to_dict(layout)
     rows = data.pop("map")
-    head = (f"# {note}\n" if note else "") + yaml.safe_dump({"name": data.pop("name")})
-    body = yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=120)
+    head = (f"# {note}\n" if note else "") + yamlio.dump({"name": data.pop("name")})
+    body = yamlio.dump(data, sort_keys=False, default_flow_style=None, width=120)
     return head + "map: |\n" + "".join(f"  {r}\n" for r in rows) + body
 
 
