@@ -652,8 +652,9 @@ def test_a_certificate_forged_at_a_lower_confidence_does_not_verify(open_lake, t
 @pytest.mark.parametrize("digest", ["12e4567890123456", "1234567890123456", "0e00000000000000", "9E99999999999999"])
 def test_seal_digests_that_look_like_numbers_read_back_as_written(digest):
     """A sha256 prefix of digits and one e reads as an exponent float in YAML 1.2 (vcrl.yamlio), where PyYAML's
-    safe_dump (YAML 1.1) leaves it unquoted: a sealed config.yaml was refused about one run in ten ("seal.created
-    must be 16 hexadecimal digits, got inf").  vcrl's dumper quotes it."""
+    safe_dump (YAML 1.1) leaves it unquoted: each sealed key has probability 14 (1/16) (10/16)^15 = 7.6e-4 of such
+    a digest, so a layout run's config.yaml (56 keys) was refused about once in 25 runs ("seal.created must be
+    16 hexadecimal digits, got inf").  vcrl's dumper quotes it."""
     from vcrl import yamlio
     from vcrl.rundir import config_text
 
